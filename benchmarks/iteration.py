@@ -98,22 +98,18 @@ def _variant_adam(agent, **kw):
     sac.actor_opt, sac.critic_opt, sac.alpha_opt = (_rebuild_adam(o, **kw) for o in (sac.actor_opt, sac.critic_opt, sac.alpha_opt))
 
 
-def _variant_transposed_conv(agent):
-    from dreamer_sac.world_model.networks import ImageDecoder
-
-    ImageDecoder.subpixel = False
-
-
 def _variant_channels_last(agent, value=True):
-    import torch
-
     from dreamer_sac.world_model.networks import ImageDecoder, ImageEncoder
 
     ImageEncoder.channels_last = ImageDecoder.channels_last = value
-    if value:
-        wm = agent.world_model
-        for m in (wm.image_encoder, wm.image_decoder):
-            m.to(memory_format=torch.channels_last)
+
+
+def _variant_channels_last_weights(agent):
+    import torch
+
+    wm = agent.world_model
+    for m in (wm.image_encoder, wm.image_decoder):
+        m.to(memory_format=torch.channels_last)
 
 
 def _variant_cat_critic(agent):
@@ -134,15 +130,22 @@ def _variant_compile(agent):
     agent.world_model._loss = torch.compile(agent.world_model._loss)
 
 
+def _variant_compile_convnets(agent):
+    agent.world_model.image_encoder.compile()
+    agent.world_model.image_decoder.compile()
+
+
 # ideas measured against the current code: each function changes a freshly built agent (--variant / --ab)
 VARIANTS = {
-    "transposed_conv": _variant_transposed_conv,  # torch's ConvTranspose2d instead of conv + pixel shuffle
-    "channels_last": _variant_channels_last,  # channels-last weights and conv inputs
-    "no_channels_last": lambda agent: _variant_channels_last(agent, False),
+    "channels_last": _variant_channels_last,  # channels-last conv inputs (the default now)
+    "no_channels_last": lambda agent: _variant_channels_last(agent, False),  # NCHW inputs to the first convs
+    "channels_last_weights": _variant_channels_last_weights,  # also channels-last conv weights
     "fused_adam": lambda agent: _variant_adam(agent, fused=True),
+    "forloop_adam": lambda agent: _variant_adam(agent, fused=False, foreach=False),  # torch's CPU default
     "foreach_adam": lambda agent: _variant_adam(agent, foreach=True),
-    "cat_critic": _variant_cat_critic,  # critic on concat(feat, action) (no column split)
+    "cat_critic": _variant_cat_critic,  # critic on concat(feat, action) also in the actor loss (no column split)
     "compile_wm": _variant_compile,  # torch.compile of the world-model loss
+    "compile_convnets": _variant_compile_convnets,  # torch.compile of the image encoder and decoder only
 }
 
 
@@ -279,21 +282,37 @@ def our_cmd(args, sets, variants=()):
 def sheeprl_cmd(args, py):
     return [str(py), str(Path(__file__).resolve().parent / "sheeprl_update.py"), "--serve", "--threads", str(args.threads),
             "--image-size", str(args.sheeprl_image_size), "--batch", str(args.batch), "--seq", str(args.seq),
-            "--horizon", str(args.sheeprl_horizon), "--warmup", str(args.warmup)]
+            "--horizon", str(args.sheeprl_horizon), "--warmup", str(args.warmup)] + (
+                ["--keep-freed-memory"] if args.sheeprl_keep_freed_memory else [])
 
 
-def alternate(workers, rounds, iters, pause=0.5):
-    """A B A B ...: each round asks every worker in turn for ``iters`` timed iterations."""
-    runs = {w.name: [] for w in workers}
+def alternate(specs, rounds, iters, fresh=False, pause=0.5):
+    """A B A B ...: each round asks every side in turn for ``iters`` timed iterations.
+
+    ``specs`` are (name, command, environment). By default every side is one long-lived worker
+    (built and warmed up once). ``fresh``: each side's turn is a new process (built and warmed
+    up again, then closed), so no two benchmark processes are alive at the same time.
+    Returns (runs per side, load averages, info per side)."""
+    runs = {name: [] for name, _, _ in specs}
+    infos = {}
     loads = []
-    for r in range(rounds):
-        for w in workers:
-            time.sleep(pause)  # let the other worker's threads go idle
-            loads.append(load_average())
-            got = w.run(iters)
-            runs[w.name] += got
-            print(f"[iteration] round {r + 1}/{rounds} {w.name}: " + ", ".join(f"{x['full']:.3f}" for x in got), flush=True)
-    return runs, loads
+    workers = {} if fresh else {name: Worker(name, cmd, env) for name, cmd, env in specs}
+    try:
+        for r in range(rounds):
+            for name, cmd, env in specs:
+                w = Worker(name, cmd, env) if fresh else workers[name]
+                infos[name] = w.info
+                time.sleep(pause)  # let the other worker's threads go idle
+                loads.append(load_average())
+                got = w.run(iters)
+                if fresh:
+                    w.close()
+                runs[name] += got
+                print(f"[iteration] round {r + 1}/{rounds} {name}: " + ", ".join(f"{x['full']:.3f}" for x in got), flush=True)
+    finally:
+        for w in workers.values():
+            w.close()
+    return runs, loads, infos
 
 
 def base_sets(args):
@@ -304,24 +323,22 @@ def base_sets(args):
 
 def compare(args):
     sets = base_sets(args)
-    workers = [Worker("ours", our_cmd(args, sets, args.variant or []), worker_env(args.threads))]
-    baseline = bool(args.baseline_root or args.ab)
+    specs = [("ours", our_cmd(args, sets, args.variant or []), worker_env(args.threads))]
+    baseline = bool(args.baseline_root or args.ab or args.ab_env)
     if baseline:  # the same benchmark on another copy of the package or with an idea applied (before/after)
-        workers.append(Worker("baseline", our_cmd(args, sets, args.ab or []),
-                              worker_env(args.threads, args.baseline_root or ROOT)))
+        env = worker_env(args.threads, args.baseline_root or ROOT)
+        env.update(kv.split("=", 1) for kv in args.ab_env or [])
+        specs.append(("baseline", our_cmd(args, sets, args.ab or []), env))
     if args.sheeprl:
         py = ensure_bench_env()
-        workers.append(Worker("sheeprl", sheeprl_cmd(args, py), worker_env(args.threads)))
-    try:
-        runs, loads = alternate(workers, args.rounds, args.iters)
-    finally:
-        for w in workers:
-            w.close()
+        specs.append(("sheeprl", sheeprl_cmd(args, py), worker_env(args.threads)))
+    runs, loads, infos = alternate(specs, args.rounds, args.iters, fresh=args.fresh)
     result = {"what": "time of one training iteration (s)", "threads": args.threads, "machine": machine(),
               "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "rounds": args.rounds, "iters": args.iters,
-              "warmup": args.warmup, "load_average_1min": loads, "sides": {}}
+              "warmup": args.warmup, "fresh_processes": bool(args.fresh), "ab_env": args.ab_env or [],
+              "load_average_1min": loads, "sides": {}}
     ours = runs["ours"]
-    o = {"info": workers[0].info, "full": summary([x["full"] for x in ours])}
+    o = {"info": infos["ours"], "full": summary([x["full"] for x in ours])}
     for p in PHASES:
         if p in ours[0]:
             o[p] = summary([x[p] for x in ours])
@@ -331,22 +348,25 @@ def compare(args):
     print(f"[iteration] ours     full {fmt(o['full'])}; " + ", ".join(f"{p} {o[p]['median']:.3f}" for p in PHASES if p in o))
     if baseline:
         bl = runs["baseline"]
-        b = {"info": workers[1].info, "full": summary([x["full"] for x in bl])}
+        b = {"info": infos["baseline"], "full": summary([x["full"] for x in bl])}
         for p in PHASES:
             if p in bl[0]:
                 b[p] = summary([x[p] for x in bl])
         result["sides"]["baseline"] = b
         print(f"[iteration] baseline full {fmt(b['full'])}; " + ", ".join(f"{p} {b[p]['median']:.3f}" for p in PHASES if p in b))
-        print(f"[iteration] ours / baseline {o['full']['median'] / b['full']['median']:.3f}")
+        result["ratios"] = {"ours_over_baseline_median": o["full"]["median"] / b["full"]["median"],
+                            "ours_over_baseline_min": o["full"]["min"] / b["full"]["min"]}
+        print(f"[iteration] ours / baseline {o['full']['median'] / b['full']['median']:.3f} (medians), "
+              f"{o['full']['min'] / b['full']['min']:.3f} (minima)")
     if args.sheeprl:
         sh = runs["sheeprl"]
-        s = {"info": workers[-1].info, **{k: summary([x[k] for x in sh]) for k in ("full", "world_model", "actor_critic")}}
+        s = {"info": infos["sheeprl"], **{k: summary([x[k] for x in sh]) for k in ("full", "world_model", "actor_critic")}}
         result["sides"]["sheeprl"] = s
-        result["ratios"] = {
+        result.setdefault("ratios", {}).update({
             "ours_over_sheeprl_world_model": o["full"]["median"] / s["world_model"]["median"],
             "ours_over_sheeprl_full": o["full"]["median"] / s["full"]["median"],
             "ours_world_model_over_sheeprl_world_model": o["world_model"]["median"] / s["world_model"]["median"],
-        }
+        })
         print(f"[iteration] sheeprl  full {fmt(s['full'])}; world_model {fmt(s['world_model'])}; "
               f"actor+critic {fmt(s['actor_critic'])}")
         print("[iteration] ratios " + ", ".join(f"{k} {v:.2f}" for k, v in result["ratios"].items()))
@@ -405,12 +425,16 @@ def main(argv=None):
     ap.add_argument("--horizon", type=int, default=5, help="our imagination horizon H")
     ap.add_argument("--sheeprl-horizon", type=int, default=15, help="SheepRL's horizon (DreamerV3: 15)")
     ap.add_argument("--sheeprl-image-size", type=int, default=64, help="SheepRL's image size (it rejects 84: powers of 2 only)")
+    ap.add_argument("--sheeprl-keep-freed-memory", action="store_true",
+                    help="give SheepRL the glibc malloc setting our agent applies on CPU (see keep_freed_memory)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu", help="our device (cuda: the agent's timer synchronises)")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--iters", type=int, default=2, help="timed iterations per worker per round")
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--sheeprl", action="store_true", help="also time SheepRL's update (creates .bench_env if missing)")
+    ap.add_argument("--fresh", action="store_true",
+                    help="a new process for every turn, so no two benchmark processes are alive at once")
     ap.add_argument("--scaling", action="store_true", help="time over --horizons and --batches instead")
     ap.add_argument("--horizons", type=int, nargs="+", default=[0, 1, 5, 10, 20])
     ap.add_argument("--batches", type=int, nargs="+", default=[4, 8, 16, 32])
@@ -420,6 +444,7 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, help="write the JSON here")
     ap.add_argument("--ab", action="append", choices=sorted(VARIANTS),
                     help="also time ours with this idea applied (the 'baseline' side), alternating")
+    ap.add_argument("--ab-env", action="append", help="KEY=VALUE in the environment of the 'baseline' side")
     ap.add_argument("--variant", action="append", choices=sorted(VARIANTS), help="apply this idea to ours")
     ap.add_argument("--serve-ours", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)

@@ -132,7 +132,7 @@ def build(args):
         state["step"] += 1
         return {"full": full, "world_model": split["world_model"], "actor_critic": split["actor_critic"]}
 
-    info = {"sheeprl": __import__("sheeprl").__version__, "torch": torch.__version__, "threads": torch.get_num_threads(),
+    info = {"sheeprl": __import__("sheeprl").__version__, "keep_freed_memory": bool(args.keep_freed_memory), "torch": torch.__version__, "threads": torch.get_num_threads(),
             "params": params, "overrides": overrides, "image_size": S, "batch": B, "seq": T, "horizon": args.horizon}
     return step, info
 
@@ -150,8 +150,15 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--set", action="append", help="extra Hydra override")
     ap.add_argument("--serve", action="store_true", help="worker mode (see module docstring)")
+    ap.add_argument("--keep-freed-memory", action="store_true",
+                    help="the glibc malloc setting Dreamer-SAC's agent applies on CPU (mmap off, high trim threshold)")
     args = ap.parse_args(argv)
     os.environ.setdefault("HYDRA_FULL_ERROR", "1")
+    if args.keep_freed_memory:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        assert libc.mallopt(-4, 0) == 1 and libc.mallopt(-1, 1 << 30) == 1  # M_MMAP_MAX, M_TRIM_THRESHOLD
     step, info = build(args)
     for _ in range(args.warmup):
         step()

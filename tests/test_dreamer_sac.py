@@ -146,3 +146,14 @@ def test_act_filters_state_and_eval_is_deterministic():
     torch.testing.assert_close(s1.deter, s2.deter)
     # the recurrent state moved on from the first step
     assert not torch.allclose(s1.deter, state.deter)
+
+
+def test_keep_freed_memory_switch(monkeypatch):
+    import sys
+
+    from dreamer_sac.agents.dreamer_sac import keep_freed_memory
+
+    monkeypatch.setenv("DREAMER_SAC_KEEP_FREED_MEMORY", "0")
+    assert keep_freed_memory() is False  # opt-out honoured
+    monkeypatch.delenv("DREAMER_SAC_KEEP_FREED_MEMORY")
+    assert keep_freed_memory() is sys.platform.startswith("linux")  # glibc accepts both mallopt calls

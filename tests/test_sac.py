@@ -304,3 +304,32 @@ def test_dreamer_sac_config_validation():
         DreamerSACConfig(horizon=-1).validate()
     with pytest.raises(ValueError, match="td_target"):
         DreamerSACConfig(td_target="lambda").validate()
+
+
+def test_act_is_the_actor_sample_without_log_density():
+    torch.manual_seed(0)
+    actor = Actor(F_DIM, A_DIM, 16, 2)
+    sac = SAC(small_cfg(), F_DIM, A_DIM)
+    sac.actor.load_state_dict(actor.state_dict())
+    feat = torch.randn(6, F_DIM)
+    for deterministic in (False, True):
+        torch.manual_seed(3)
+        want, _ = actor(feat, deterministic)
+        torch.manual_seed(3)
+        torch.testing.assert_close(sac.act(feat, deterministic), want.detach())
+
+
+def test_critic_column_split_equals_concat():
+    """The actor-loss path (first Linear column-split) is the same map and the same action gradient."""
+    torch.manual_seed(0)
+    critic = TwinCritic(F_DIM, A_DIM, 16, 2)
+    feat, action = torch.randn(5, F_DIM), torch.randn(5, A_DIM)
+    a1 = action.clone().requires_grad_(True)
+    q_split = critic(feat, a1)  # feat needs no grad, action does -> split path
+    a2 = action.clone().requires_grad_(True)
+    f2 = feat.clone().requires_grad_(True)
+    q_cat = critic(f2, a2)  # concat path
+    for qs, qc in zip(q_split, q_cat):
+        torch.testing.assert_close(qs, qc)
+    torch.testing.assert_close(torch.autograd.grad(sum(q.sum() for q in q_split), a1)[0],
+                               torch.autograd.grad(sum(q.sum() for q in q_cat), a2)[0])

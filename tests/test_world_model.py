@@ -130,6 +130,44 @@ def test_encoder_decoder_shapes(hw, final, flat):
     assert dec(x).shape == (2, 5, *hw)
 
 
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_encoder_decoder_layouts_compute_the_same_map(channels_last, monkeypatch):
+    """The channels-last fast path (and the cached inference weights) is the same function as NCHW."""
+    torch.manual_seed(0)
+    enc = ImageEncoder((5, 20, 20), depth=4, kernel=4)
+    dec = ImageDecoder(12, enc, kernel=4)
+    img, feat = torch.rand(3, 5, 20, 20) - 0.5, torch.randn(3, 12)
+    monkeypatch.setattr(ImageEncoder, "channels_last", False)
+    monkeypatch.setattr(ImageDecoder, "channels_last", False)
+    ref_e, ref_d = enc(img), dec(feat)
+    monkeypatch.setattr(ImageEncoder, "channels_last", channels_last)
+    monkeypatch.setattr(ImageDecoder, "channels_last", channels_last)
+    torch.testing.assert_close(enc(img), ref_e, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(dec(feat), ref_d, rtol=1e-5, atol=1e-5)
+    with torch.no_grad():  # acting path: cached channels-last weights
+        torch.testing.assert_close(enc(img), ref_e, rtol=1e-5, atol=1e-5)
+
+
+def test_encoder_inference_weight_cache_follows_optimiser_steps():
+    """The cached channels-last copies are refreshed after every in-place weight change."""
+    torch.manual_seed(0)
+    enc = ImageEncoder((3, 16, 16), depth=4, kernel=4)
+    img = torch.rand(2, 3, 16, 16)
+    opt = torch.optim.SGD(enc.parameters(), lr=0.5)
+    for _ in range(3):
+        with torch.no_grad():
+            cached = enc(img)
+        torch.testing.assert_close(cached, enc(img).detach(), rtol=1e-5, atol=1e-5)
+        opt.zero_grad()
+        enc(img).pow(2).sum().backward()
+        opt.step()
+        with torch.no_grad():
+            assert not torch.allclose(enc(img), cached)  # not served from the stale cache
+    enc.load_state_dict({k: torch.zeros_like(v) for k, v in enc.state_dict().items()})
+    with torch.no_grad():
+        torch.testing.assert_close(enc(img), enc.convs(img).reshape(2, -1))
+
+
 def test_channel_layernorm_normalises_each_pixel():
     x = torch.randn(2, 8, 5, 5) * 3 + 1
     y = ChannelLayerNorm(8)(x)

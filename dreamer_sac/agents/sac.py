@@ -97,13 +97,16 @@ class TwinCritic(nn.Module):
         assert action.shape[-1] == self.action_dim, f"critic expects (..., {self.action_dim}) actions, got {tuple(action.shape)}"
         assert feat.shape[:-1] == action.shape[:-1], f"feat {tuple(feat.shape)} and action {tuple(action.shape)} batch dims differ"
         action = action.to(feat.dtype)
-        return self._q(self.q1, feat, action), self._q(self.q2, feat, action)
+        if action.requires_grad and not feat.requires_grad:  # the actor loss
+            return self._q_split(self.q1, feat, action), self._q_split(self.q2, feat, action)
+        x = torch.cat([feat, action], dim=-1)
+        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
 
-    def _q(self, net: nn.Sequential, feat: Tensor, action: Tensor) -> Tensor:
+    def _q_split(self, net: nn.Sequential, feat: Tensor, action: Tensor) -> Tensor:
         """``net(concat(feat, action))`` with the first Linear applied column-split,
-        ``W_f feat + W_a action + b`` (the same map): no concat copy, and when only the action
-        needs a gradient (the actor loss) the backward pass skips the (rows x F) product that
-        would go to the stop-gradient features."""
+        ``W_f feat + W_a action + b`` (the same map). When only the action needs a gradient (the
+        actor loss on stop-gradient states) the backward pass then skips the (rows x F) product
+        that the concat would send back to the features (measured: benchmarks/README.md)."""
         first = net[0]
         w = first.weight
         x = F.linear(feat, w[:, :self.feature_dim], first.bias) + F.linear(action, w[:, self.feature_dim:])
@@ -150,9 +153,10 @@ class SAC(nn.Module):
         self._critic_params = list(self.critic.parameters()) + extra
         self._actor_params = list(self.actor.parameters())
 
-        self.actor_opt = torch.optim.Adam(self._actor_params, lr=cfg.actor_lr, eps=cfg.adam_eps)
-        self.critic_opt = torch.optim.Adam(self._critic_params, lr=cfg.critic_lr, eps=cfg.adam_eps)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr, eps=cfg.adam_eps)
+        # fused: one kernel per step instead of a Python loop over tensors (same Adam update)
+        self.actor_opt = torch.optim.Adam(self._actor_params, lr=cfg.actor_lr, eps=cfg.adam_eps, fused=True)
+        self.critic_opt = torch.optim.Adam(self._critic_params, lr=cfg.critic_lr, eps=cfg.adam_eps, fused=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr, eps=cfg.adam_eps, fused=True)
 
     # ------------------------------------------------------------------ inference
     @property
@@ -162,9 +166,11 @@ class SAC(nn.Module):
 
     @torch.no_grad()
     def act(self, feat: Tensor, deterministic: bool = False) -> Tensor:
-        """Action (..., A) in [-1, 1]; works under ``torch.inference_mode`` too."""
-        action, _ = self.actor(feat, deterministic)
-        return action
+        """Action (..., A) in [-1, 1]; works under ``torch.inference_mode`` too. The same action
+        (and random draw) as ``self.actor(feat, deterministic)[0]``, without its log-density."""
+        mean, log_std = self.actor.dist_params(feat)
+        eps = torch.zeros_like(mean) if deterministic else torch.randn_like(mean)
+        return torch.tanh(mean + log_std.exp() * eps)
 
     @torch.no_grad()
     def soft_value(self, feat: Tensor) -> Tensor:

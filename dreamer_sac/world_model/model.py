@@ -65,7 +65,8 @@ class WorldModel(nn.Module):
         self.cont_head = MLP(FA, 1, U, L)
         self.register_buffer("bins", make_bins(cfg.reward_bins, cfg.bins_low, cfg.bins_high), persistent=False)
         # the optimiser is owned here so checkpointing can save self.optimizer.state_dict()
-        self.optimizer = torch.optim.Adam(self.parameters(), lr=cfg.lr, eps=cfg.eps)
+        # fused: one kernel per step instead of a Python loop over ~100 tensors (same Adam update)
+        self.optimizer = torch.optim.Adam(self.parameters(), lr=cfg.lr, eps=cfg.eps, fused=True)
 
     # ------------------------------------------------------------------------------------------
     # parameter groups
@@ -197,8 +198,14 @@ class WorldModel(nn.Module):
         cfg = self.cfg
         dev = self.device
         b = batch.to(dev)
-        # the scaled image is both the encoder's input and the decoder's target: convert it once
-        target = preprocess_image(b.image)
+        # the scaled image is both the encoder's input and the decoder's target: convert it once,
+        # channels-last (the layout the convs use and the decoder's output has; the uint8 copy is cheap)
+        image = b.image
+        lead = image.shape[:-3]
+        flat = image.reshape(-1, *image.shape[-3:])
+        if self.image_encoder.channels_last:
+            flat = flat.contiguous(memory_format=torch.channels_last)
+        target = preprocess_image(flat).reshape(image.shape)  # (B, T, C, H, W), channels-last strides
         embed = torch.cat([self.image_encoder(target), self.vector_encoder(b.vector.to(torch.float32))], -1)
         post, prior = self.rssm.observe(embed, b.action.float(), b.is_first, sample=sample)
         feat = self.feature(post)
@@ -207,7 +214,8 @@ class WorldModel(nn.Module):
 
         raw: Dict[str, torch.Tensor] = {}
         # observation NLL (unit-variance Gaussian up to a constant): sum over pixels / dims, mean over (B, T)
-        raw["image"] = (self.image_decoder(inp["decoder"]) - target).pow(2).sum((-3, -2, -1)).mean()
+        # = (pred - target)^2 summed over pixels, mean over (B, T); one fused kernel
+        raw["image"] = F.mse_loss(self.image_decoder(inp["decoder"]), target, reduction="sum") / lead.numel()
         raw["vector"] = (self.vector_decoder(inp["decoder"]) - symlog(b.vector)).pow(2).sum(-1).mean()
 
         # reward (Eq. 16) and continue heads read (s_t, a_t); masked to rows carrying a transition

@@ -14,7 +14,6 @@ from typing import List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from .distributions import symlog
 
@@ -103,13 +102,36 @@ class ImageEncoder(nn.Module):
         self.out_dim = chans[-1] * sizes[-1][0] * sizes[-1][1]
 
     # feed the convs channels-last (NHWC) tensors: see benchmarks/README.md for the measured effect
-    channels_last: bool = False
+    channels_last: bool = True
+    # without autograd (acting): reuse channels-last copies of the conv weights instead of
+    # letting every call convert them (most of the conv time for one image)
+    cache_inference_weights: bool = True
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         x, lead = _flatten_lead(image, 3)
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
+            if self.cache_inference_weights and not torch.is_grad_enabled():
+                for layer in self.convs:
+                    if isinstance(layer, nn.Conv2d):
+                        x = torch.nn.functional.conv2d(x, self._inference_weight(layer), layer.bias, layer.stride,
+                                                       layer.padding, layer.dilation, layer.groups)
+                    else:
+                        x = layer(x)
+                return x.reshape(*lead, self.out_dim)
         return self.convs(x).reshape(*lead, self.out_dim)
+
+    def _inference_weight(self, conv: nn.Conv2d) -> torch.Tensor:
+        """Channels-last copy of ``conv.weight``, refreshed whenever the weight changed (its
+        version counter moves with every in-place update: optimiser steps, load_state_dict)."""
+        w = conv.weight
+        key = (w._version, w.data_ptr(), w.device, w.dtype)
+        cache = self.__dict__.setdefault("_weight_cache", {})
+        hit = cache.get(id(conv))
+        if hit is None or hit[0] != key:
+            hit = (key, w.detach().contiguous(memory_format=torch.channels_last))
+            cache[id(conv)] = hit
+        return hit[1]
 
 
 class ImageDecoder(nn.Module):
@@ -150,56 +172,14 @@ class ImageDecoder(nn.Module):
         self.deconvs = nn.Sequential(*layers)
         self.image_shape = encoder.image_shape
 
-    # Run every k=4 transposed conv as one ordinary conv + pixel shuffle (same map, same
-    # parameters; see subpixel_conv_transpose). False: torch's ConvTranspose2d (slower on CPU).
-    subpixel: bool = True
-    channels_last: bool = False  # as ImageEncoder.channels_last
+    channels_last: bool = True  # as ImageEncoder.channels_last
 
     def forward(self, feature: torch.Tensor) -> torch.Tensor:
         x, lead = _flatten_lead(feature, 1)
         x = self.proj(x).reshape(-1, *self.first_shape)
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
-        if self.subpixel:
-            for layer in self.deconvs:
-                if isinstance(layer, nn.ConvTranspose2d) and _subpixel_ok(layer):
-                    x = subpixel_conv_transpose(x, layer)
-                else:
-                    x = layer(x)
-        else:
-            x = self.deconvs(x)
-        return x.reshape(*lead, *self.image_shape)
-
-
-_SUBPIXEL_TAPS = (2, 0), (3, 1)  # [sub-position u][window tap a] -> kernel index, for k=4, s=2, p=1
-
-
-def _subpixel_ok(layer: nn.ConvTranspose2d) -> bool:
-    return (tuple(layer.kernel_size) == (4, 4) and tuple(layer.stride) == (2, 2) and tuple(layer.padding) == (1, 1)
-            and tuple(layer.dilation) == (1, 1) and layer.groups == 1 and all(0 <= o <= 1 for o in layer.output_padding))
-
-
-def subpixel_conv_transpose(x: torch.Tensor, layer: nn.ConvTranspose2d) -> torch.Tensor:
-    """``layer(x)`` for a ConvTranspose2d(k=4, stride=2, padding=1, output_padding 0/1), computed as
-    one stride-1 2x2 convolution with 4x the output channels followed by a pixel shuffle.
-
-    Output row ``2q - 1`` of the transposed conv reads input rows ``q - 1, q`` with kernel taps
-    (2, 0) and row ``2q`` reads the same rows with taps (3, 1): with padding 1, conv position q
-    sees exactly rows ``q - 1, q``, so one 2x2 conv whose 4 output groups hold the 2 x 2 tap
-    selections gives all outputs, interleaved by ``pixel_shuffle`` and shifted by one (the crop).
-    Same function and parameters as the layer (only the summation order differs); forward and
-    backward are ordinary convolutions, which CPU backends run much faster than transposed ones.
-    """
-    w = layer.weight  # (Cin, Cout, 4, 4)
-    cin, cout = w.shape[0], w.shape[1]
-    idx = torch.tensor(_SUBPIXEL_TAPS, device=w.device)  # (u, a)
-    wc = w[:, :, idx][:, :, :, :, idx]  # (Cin, Cout, u, a, v, b)
-    wc = wc.permute(1, 2, 4, 0, 3, 5).reshape(cout * 4, cin, 2, 2)  # out channel o*4 + u*2 + v
-    bias = layer.bias.repeat_interleave(4) if layer.bias is not None else None
-    y = F.pixel_shuffle(F.conv2d(x, wc, bias, padding=1), 2)  # rows -1 .. 2H of the transposed conv
-    oh = (x.shape[-2] - 1) * 2 - 2 + 4 + layer.output_padding[0]
-    ow = (x.shape[-1] - 1) * 2 - 2 + 4 + layer.output_padding[1]
-    return y[..., 1:1 + oh, 1:1 + ow]
+        return self.deconvs(x).reshape(*lead, *self.image_shape)
 
 
 class VectorEncoder(nn.Module):

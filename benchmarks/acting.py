@@ -167,12 +167,18 @@ def memory(args):
                           "peak_rss_trainer_bytes": peak_main, "peak_rss_tree_bytes": peak_tree,
                           "note": "trainer = main process (agent + replay); tree adds the simulator worker. The replay is "
                                   "allocated with np.zeros, so only the rows written are resident."}
+    # the replay is the only part that grows with the run: project the peak to the preset's full run
+    cpu_per_row = SequenceReplay.bytes_per_row(cpu.env.image_shape, cpu.env.vector_dim, cpu.env.action_dim)
+    written = args.rss_steps + args.rss_steps // max(1, cpu.env.horizon)  # env steps + at most one final row per episode
+    out["rss_cpu_run"]["projected_full_run_tree_bytes"] = peak_tree + cpu_per_row * max(0, cpu.train.replay_rows - written)
+    out["rss_cpu_run"]["full_run_rows"] = cpu.train.replay_rows
     mib = 2 ** 20
     print(f"[memory] replay 40k rows at {env.image_shape}: {out['replay']['rows_40k'] / mib:.0f} MiB "
           f"({per_row} B/row); default capacity {paper.train.replay_rows} rows = "
           f"{out['replay']['default_capacity_bytes'] / mib:.0f} MiB")
     print(f"[memory] cpu run of {args.rss_steps} steps: peak RSS trainer {peak_main / mib:.0f} MiB, "
-          f"with simulator worker {peak_tree / mib:.0f} MiB")
+          f"with simulator worker {peak_tree / mib:.0f} MiB; projected to the preset's full run "
+          f"({cpu.train.replay_rows} replay rows): {out['rss_cpu_run']['projected_full_run_tree_bytes'] / mib:.0f} MiB")
     return out
 
 

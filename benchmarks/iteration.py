@@ -318,6 +318,8 @@ def alternate(specs, rounds, iters, fresh=False, pause=0.5):
 def base_sets(args):
     sets = [f"env.image_size={args.image_size}", f"train.batch_size={args.batch}", f"train.seq_len={args.seq}",
             f"dreamer_sac.horizon={args.horizon}"]
+    if args.channels is not None:  # 3: an RGB-sized image as in SheepRL's anchor (no simulator is made here)
+        sets.append("env.image_source=" + {3: "rgb", 5: "topdown"}[args.channels])
     return sets + list(args.set or [])
 
 
@@ -420,6 +422,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="paper", help="our preset (default paper: the paper's network sizes)")
     ap.add_argument("--image-size", type=int, default=64)
+    ap.add_argument("--channels", type=int, choices=(3, 5),
+                    help="image channels of ours: 5 = the top-down image (default), 3 = RGB-sized as SheepRL's 64x64x3")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--seq", type=int, default=32)
     ap.add_argument("--horizon", type=int, default=5, help="our imagination horizon H")

@@ -109,6 +109,44 @@ def test_unimix_floor_and_straight_through_sample():
     assert (dist.kl(a, b) > 0).all()
 
 
+def test_sample_is_gumbel_max_with_straight_through_probs():
+    """The draw is argmax(log p + Gumbel) from one uniform per class; the gradient is that of p."""
+    dist = DiscreteLatent(4, 6, unimix=0.01)
+    logits = torch.randn(3, 4, 6, requires_grad=True)
+    torch.manual_seed(7)
+    z = dist.sample(logits)
+    torch.manual_seed(7)
+    u = torch.rand(3, 4, 6).clamp_(1e-20, 1.0 - 1e-7)
+    p = dist.probs(logits)
+    want = torch.nn.functional.one_hot(torch.argmax(torch.log(p) - torch.log(-torch.log(u)), -1), 6).float()
+    torch.testing.assert_close(z.detach(), want)
+    w = torch.randn(3, 4, 6)
+    g, = torch.autograd.grad((z * w).sum(), logits)
+    g_ref, = torch.autograd.grad((p * w).sum(), logits)
+    torch.testing.assert_close(g, g_ref)
+
+
+@pytest.mark.parametrize("latent", ["discrete", "gaussian"])
+def test_kl_balanced_equals_two_detached_kls(latent):
+    wm = small_model(latent=latent)
+    b = batch()
+    embed = wm.encode(b.image, b.vector)
+    post, prior = wm.rssm.observe(embed, b.action, b.is_first)
+    dyn, rep = wm.rssm.kl_balanced(post, prior)
+    dyn_ref, rep_ref = wm.rssm.kl(post.detach(), prior), wm.rssm.kl(post, prior.detach())
+    torch.testing.assert_close(dyn, dyn_ref)
+    torch.testing.assert_close(rep, rep_ref)
+    params = [p for p in wm.rssm.parameters() if p.requires_grad]
+    for got, ref in ((dyn, dyn_ref), (rep, rep_ref), (0.5 * dyn + 0.1 * rep, 0.5 * dyn_ref + 0.1 * rep_ref)):
+        g = torch.autograd.grad(got.mean(), params, retain_graph=True, allow_unused=True)
+        g_ref = torch.autograd.grad(ref.mean(), params, retain_graph=True, allow_unused=True)
+        for a, c in zip(g, g_ref):
+            if a is None or c is None:
+                assert a is None and c is None or (a if a is not None else c).abs().max() == 0
+            else:
+                torch.testing.assert_close(a, c)
+
+
 def test_gaussian_kl_matches_torch():
     g = GaussianLatent(6, min_std=0.1)
     mean, std = g.params(torch.randn(3, 12))

@@ -115,15 +115,14 @@ def imagine(world_model: WorldModel, sac: SAC, start, horizon: int):
     feats = [world_model.feature(state)]
     actions = []
     for _ in range(horizon):
-        action, _ = sac.actor(feats[-1])
+        action = sac.act(feats[-1])  # a sample of the current actor (its log-density is not needed here)
         state = world_model.imagine_step(state, action)
         actions.append(action)
         feats.append(world_model.feature(state))
     feat = torch.stack(feats)
     action = torch.stack(actions)
-    reward = world_model.reward(feat[:-1], action)
-    cont = world_model.cont(feat[:-1], action)
-    return feat, action, reward, cont
+    heads = world_model.heads(feat[:-1], action)  # reward (Eq. 6) and continue from one head input
+    return feat, action, heads["reward"], heads["cont"]
 
 
 def build_sac_rows(world_model: WorldModel, sac: SAC, cfg: DreamerSACConfig, posterior, batch: SequenceBatch,

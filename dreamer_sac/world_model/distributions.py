@@ -117,11 +117,11 @@ class DiscreteLatent:
 
     def sample(self, logits: torch.Tensor) -> torch.Tensor:
         """One-hot sample (Gumbel-max) with straight-through gradient; shape of ``logits``."""
-        logp = self.log_probs(logits)
-        u = torch.rand_like(logp).clamp_(1e-20, 1.0 - 1e-7)
-        idx = torch.argmax(logp - torch.log(-torch.log(u)), dim=-1)
-        onehot = F.one_hot(idx, self.classes).to(logp.dtype)
-        probs = logp.exp()
+        probs = self.probs(logits)
+        with torch.no_grad():  # the draw itself needs no graph: only ``probs`` carries the gradient
+            u = torch.rand_like(probs).clamp_(1e-20, 1.0 - 1e-7)
+            idx = torch.argmax(torch.log(probs) - torch.log(-torch.log(u)), dim=-1)
+            onehot = F.one_hot(idx, self.classes).to(probs.dtype)
         return onehot + probs - probs.detach()
 
     def mode(self, logits: torch.Tensor) -> torch.Tensor:
@@ -134,6 +134,16 @@ class DiscreteLatent:
         """KL(lhs || rhs) summed over the ``stoch`` variables; shape ``logits.shape[:-2]``."""
         lp, rp = self.log_probs(lhs_logits), self.log_probs(rhs_logits)
         return (lp.exp() * (lp - rp)).sum((-2, -1))
+
+    def kl_balanced(self, post_logits: torch.Tensor, prior_logits: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """``(KL(sg(post) || prior), KL(post || sg(prior)))`` (DreamerV3's dynamics and
+        representation terms) from one evaluation of each side's log-probabilities: the same
+        values and gradients as two :meth:`kl` calls on detached logits."""
+        lp, rp = self.log_probs(post_logits), self.log_probs(prior_logits)
+        lp_sg, rp_sg = lp.detach(), rp.detach()
+        dyn = (lp_sg.exp() * (lp_sg - rp)).sum((-2, -1))
+        rep = (lp.exp() * (lp - rp_sg)).sum((-2, -1))
+        return dyn, rep
 
     def entropy(self, logits: torch.Tensor) -> torch.Tensor:
         lp = self.log_probs(logits)

@@ -237,8 +237,7 @@ class WorldModel(nn.Module):
         raw["cont"] = masked_mean(F.binary_cross_entropy_with_logits(cont_logit, cont_target, reduction="none"))
 
         # KL balancing (DreamerV3) with free bits, per step, then mean over (B, T)
-        kl_dyn = self.rssm.kl(post.detach(), prior)
-        kl_rep = self.rssm.kl(post, prior.detach())
+        kl_dyn, kl_rep = self.rssm.kl_balanced(post, prior)  # KL(sg(q) || p), KL(q || sg(p))
         raw["kl_dyn"] = torch.clamp(kl_dyn, min=cfg.free_nats).mean()
         raw["kl_rep"] = torch.clamp(kl_rep, min=cfg.free_nats).mean()
 

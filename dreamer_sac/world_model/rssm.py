@@ -292,6 +292,12 @@ class RSSM(nn.Module):
             return self.dist.kl(lhs.logits, rhs.logits)
         return self.dist.kl(lhs.mean, lhs.std, rhs.mean, rhs.std)
 
+    def kl_balanced(self, post: RSSMState, prior: RSSMState) -> Tuple[torch.Tensor, torch.Tensor]:
+        """``(kl_dyn, kl_rep) = (KL(sg(post) || prior), KL(post || sg(prior)))`` per batch element."""
+        if self.discrete:
+            return self.dist.kl_balanced(post.logits, prior.logits)
+        return self.kl(post.detach(), prior), self.kl(post, prior.detach())
+
     def entropy(self, state: RSSMState) -> torch.Tensor:
         if self.discrete:
             return self.dist.entropy(state.logits)

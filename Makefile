@@ -32,7 +32,7 @@ demo: install
 	@echo "Report: $(DEMO_OUT)/report.md"
 
 bench: install
-	$(PY) benchmarks/iteration.py
+	PY=$(PY) bash benchmarks/run_all.sh
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

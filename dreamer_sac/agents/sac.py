@@ -153,10 +153,9 @@ class SAC(nn.Module):
         self._critic_params = list(self.critic.parameters()) + extra
         self._actor_params = list(self.actor.parameters())
 
-        # fused: one kernel per step instead of a Python loop over tensors (same Adam update)
-        self.actor_opt = torch.optim.Adam(self._actor_params, lr=cfg.actor_lr, eps=cfg.adam_eps, fused=True)
-        self.critic_opt = torch.optim.Adam(self._critic_params, lr=cfg.critic_lr, eps=cfg.adam_eps, fused=True)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr, eps=cfg.adam_eps, fused=True)
+        self.actor_opt = torch.optim.Adam(self._actor_params, lr=cfg.actor_lr, eps=cfg.adam_eps)
+        self.critic_opt = torch.optim.Adam(self._critic_params, lr=cfg.critic_lr, eps=cfg.adam_eps)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr, eps=cfg.adam_eps)
 
     # ------------------------------------------------------------------ inference
     @property

@@ -65,8 +65,8 @@ class WorldModel(nn.Module):
         self.cont_head = MLP(FA, 1, U, L)
         self.register_buffer("bins", make_bins(cfg.reward_bins, cfg.bins_low, cfg.bins_high), persistent=False)
         # the optimiser is owned here so checkpointing can save self.optimizer.state_dict()
-        # fused: one kernel per step instead of a Python loop over ~100 tensors (same Adam update)
-        self.optimizer = torch.optim.Adam(self.parameters(), lr=cfg.lr, eps=cfg.eps, fused=True)
+        # (fused=True measured no faster on CPU: benchmarks/results/ablations/fused_adam.json)
+        self.optimizer = torch.optim.Adam(self.parameters(), lr=cfg.lr, eps=cfg.eps)
 
     # ------------------------------------------------------------------------------------------
     # parameter groups

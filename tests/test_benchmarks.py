@@ -1,0 +1,61 @@
+"""The issue-8 benchmark scripts still run and count what they claim (tiny sizes; timings not checked)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT / "benchmarks"
+
+
+def run_iteration(tmp_path, *extra):
+    out = tmp_path / "it.json"
+    cmd = [sys.executable, str(BENCH / "iteration.py"), "--preset", "debug", "--image-size", "16", "--batch", "2",
+           "--seq", "4", "--horizon", "2", "--threads", "1", "--rounds", "1", "--iters", "1", "--warmup", "0",
+           "--out", str(out), *extra]
+    subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True, timeout=300)
+    return json.loads(out.read_text())
+
+
+@pytest.mark.slow
+def test_iteration_benchmark_ab_counts_rows_and_phases(tmp_path):
+    d = run_iteration(tmp_path, "--ab", "cat_critic", "--channels", "3")
+    ours, base = d["sides"]["ours"], d["sides"]["baseline"]
+    assert ours["info"]["image_shape"] == [3, 16, 16]  # --channels 3: SheepRL's RGB-sized image
+    assert base["info"]["variants"] == ["cat_critic"] and ours["info"]["variants"] == []
+    for side in (ours, base):
+        assert side["full"]["n"] == 1
+        for phase in ("world_model", "imagination", "critic", "actor"):
+            assert side[phase]["median"] > 0
+        # the phases are parts of the iteration
+        parts = sum(side[p]["median"] for p in ("sample", "world_model", "real_targets", "imagination", "critic", "actor"))
+        assert parts <= side["full"]["median"] * 1.01
+    assert d["ratios"]["ours_over_baseline_median"] == pytest.approx(ours["full"]["median"] / base["full"]["median"])
+
+
+@pytest.mark.slow
+def test_scaling_benchmark_imagined_rows_are_b_t_h(tmp_path):
+    d = run_iteration(tmp_path, "--scaling", "--horizons", "0", "2", "3", "--batches", "2", "3")
+    rows = {(r["horizon"], r["batch"]): r for r in d["rows"]}
+    for (h, b), r in rows.items():
+        assert r["rows_imagined"] == b * 4 * h  # every posterior state of the B x T batch starts an H-step rollout
+    assert rows[(2, 2)]["rel_time"] == pytest.approx(1.0)
+
+
+def test_summarize_renders_the_committed_results():
+    sys.path.insert(0, str(BENCH))
+    try:
+        import summarize
+    finally:
+        sys.path.remove(str(BENCH))
+    text = summarize.render()
+    d = json.loads((BENCH / "results" / "iteration_64_rgb.json").read_text())
+    want = f"**{d['ratios']['ours_over_sheeprl_world_model']:.2f}** | **{d['ratios']['ours_over_sheeprl_full']:.2f}**"
+    assert want in text  # the table shows the JSON's numbers, not hand-typed ones
+    for heading in ("Target 1", "Target 2", "Target 3", "Target 4"):
+        assert heading in text

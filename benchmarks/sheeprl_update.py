@@ -1,7 +1,8 @@
 """SheepRL 0.8.4 DreamerV3: time one gradient step (``train()``) on random batches (issue 8 anchor).
 
 Runs INSIDE the benchmark-only environment (``.bench_env``, made by ``benchmarks/iteration.py
---sheeprl``); it never imports ``dreamer_sac``. Sizes are the issue's: batch 16 x 32, 64x64x3 image
+--sheeprl``); of ``dreamer_sac`` it loads only the standard-library file
+``dreamer_sac/utils/memory.py`` (by path, for ``--keep-freed-memory``). Sizes are the issue's: batch 16 x 32, 64x64x3 image
 + 125-d vector, CNN 32-64-128-256, RSSM 256 deterministic + 32x32 stochastic, hidden 256, MLPs
 2 x 256, horizon 15, continuous 2-d action, CPU, float32, eager.
 
@@ -137,6 +138,18 @@ def build(args):
     return step, info
 
 
+def _load_memory_module():
+    """dreamer_sac/utils/memory.py by path: the same allocator setting as our agents, without the package."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "dreamer_sac" / "utils" / "memory.py"
+    spec = importlib.util.spec_from_file_location("dreamer_sac_memory", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=2)
@@ -154,11 +167,8 @@ def main(argv=None):
                     help="the glibc malloc setting Dreamer-SAC's agent applies on CPU (mmap off, high trim threshold)")
     args = ap.parse_args(argv)
     os.environ.setdefault("HYDRA_FULL_ERROR", "1")
-    if args.keep_freed_memory:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6")
-        assert libc.mallopt(-4, 0) == 1 and libc.mallopt(-1, 1 << 30) == 1  # M_MMAP_MAX, M_TRIM_THRESHOLD
+    if args.keep_freed_memory and not _load_memory_module().keep_freed_memory():
+        raise SystemExit("--keep-freed-memory: glibc's mallopt was refused (or DREAMER_SAC_KEEP_FREED_MEMORY=0 is set)")
     step, info = build(args)
     for _ in range(args.warmup):
         step()

@@ -151,7 +151,7 @@ def test_act_filters_state_and_eval_is_deterministic():
 def test_keep_freed_memory_switch(monkeypatch):
     import sys
 
-    from dreamer_sac.agents.dreamer_sac import keep_freed_memory
+    from dreamer_sac.utils.memory import keep_freed_memory
 
     monkeypatch.setenv("DREAMER_SAC_KEEP_FREED_MEMORY", "0")
     assert keep_freed_memory() is False  # opt-out honoured

@@ -19,6 +19,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from dreamer_sac.utils.memory import keep_freed_memory
+
 
 def obs_to_tensors(obs: Mapping[str, np.ndarray], device: torch.device) -> Tuple[torch.Tensor, torch.Tensor]:
     image = torch.as_tensor(np.asarray(obs["image"]), device=device)
@@ -62,6 +64,9 @@ class Agent(nn.Module):
         super().__init__()
         self._device = torch.device(device)
         self.timer = Timer(self._device)
+        if self._device.type == "cpu":
+            # every algorithm gets the same allocator, so equal-wall-time comparisons stay fair
+            keep_freed_memory()
 
     @property
     def device(self) -> torch.device:

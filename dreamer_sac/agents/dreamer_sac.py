@@ -50,31 +50,6 @@ from dreamer_sac.world_model.config import WorldModelConfig
 from dreamer_sac.world_model.model import WorldModel
 
 
-def keep_freed_memory() -> bool:
-    """Make glibc's malloc keep freed memory for reuse instead of returning it to the system.
-
-    An iteration allocates and frees tens of large activation tensors (tens of MB each at the
-    paper's sizes). By default glibc serves each with a fresh ``mmap`` and unmaps it on free, so
-    every iteration page-faults (and zeroes) gigabytes again; on the 2-core VM this cost about a
-    tenth of an iteration (benchmarks/README.md). With ``M_MMAP_MAX = 0`` and a high trim
-    threshold the freed blocks are reused. Process-wide; resident memory then stays at the
-    iteration's peak instead of dropping between iterations. No-op (False) off glibc or with the
-    environment variable ``DREAMER_SAC_KEEP_FREED_MEMORY=0``.
-    """
-    import ctypes
-    import os
-    import sys
-
-    if not sys.platform.startswith("linux") or os.environ.get("DREAMER_SAC_KEEP_FREED_MEMORY", "1") == "0":
-        return False
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
-        return bool(libc.mallopt(M_MMAP_MAX, 0)) and bool(libc.mallopt(M_TRIM_THRESHOLD, 1 << 30))
-    except (OSError, AttributeError):
-        return False
-
-
 @dataclass
 class SACRows:
     """The union fed to one SAC update. ``n_real`` + ``n_imagined`` = rows of ``critic_feat``."""
@@ -192,8 +167,6 @@ class DreamerSACAgent(Agent):
                  image_shape, vector_dim: int, action_dim: int, batch_size: int, seq_len: int, device):
         super().__init__(device)
         cfg.validate()
-        if self.device.type == "cpu":
-            keep_freed_memory()
         self.cfg = cfg
         self.batch_size, self.seq_len = int(batch_size), int(seq_len)
         self.action_dim = action_dim

@@ -98,7 +98,7 @@ def _variant_adam(agent, **kw):
     sac.actor_opt, sac.critic_opt, sac.alpha_opt = (_rebuild_adam(o, **kw) for o in (sac.actor_opt, sac.critic_opt, sac.alpha_opt))
 
 
-def _variant_channels_last(agent, value=True):
+def _variant_channels_last(agent, value):
     from dreamer_sac.world_model.networks import ImageDecoder, ImageEncoder
 
     ImageEncoder.channels_last = ImageDecoder.channels_last = value
@@ -137,7 +137,6 @@ def _variant_compile_convnets(agent):
 
 # ideas measured against the current code: each function changes a freshly built agent (--variant / --ab)
 VARIANTS = {
-    "channels_last": _variant_channels_last,  # channels-last conv inputs (the default now)
     "no_channels_last": lambda agent: _variant_channels_last(agent, False),  # NCHW inputs to the first convs
     "channels_last_weights": _variant_channels_last_weights,  # also channels-last conv weights
     "fused_adam": lambda agent: _variant_adam(agent, fused=True),
@@ -323,6 +322,19 @@ def base_sets(args):
     return sets + list(args.set or [])
 
 
+def our_side(xs, info, label: str) -> dict:
+    """Summary of one side running our agent (ours or the A/B 'baseline'): full time, each phase,
+    the actor-critic part and the SAC row counts; printed as one line."""
+    side = {"info": info, "full": summary([x["full"] for x in xs])}
+    for p in PHASES:
+        if p in xs[0]:
+            side[p] = summary([x[p] for x in xs])
+    side["actor_critic"] = summary([x.get("real_targets", 0) + x.get("imagination", 0) + x["critic"] + x["actor"] for x in xs])
+    side["rows"] = {"real": xs[0]["rows_real"], "imagined": xs[0]["rows_imagined"]}
+    print(f"[iteration] {label} full {fmt(side['full'])}; " + ", ".join(f"{p} {side[p]['median']:.3f}" for p in PHASES if p in side))
+    return side
+
+
 def compare(args):
     sets = base_sets(args)
     specs = [("ours", our_cmd(args, sets, args.variant or []), worker_env(args.threads))]
@@ -339,23 +351,9 @@ def compare(args):
               "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "rounds": args.rounds, "iters": args.iters,
               "warmup": args.warmup, "fresh_processes": bool(args.fresh), "ab_env": args.ab_env or [],
               "load_average_1min": loads, "sides": {}}
-    ours = runs["ours"]
-    o = {"info": infos["ours"], "full": summary([x["full"] for x in ours])}
-    for p in PHASES:
-        if p in ours[0]:
-            o[p] = summary([x[p] for x in ours])
-    o["actor_critic"] = summary([x.get("real_targets", 0) + x.get("imagination", 0) + x["critic"] + x["actor"] for x in ours])
-    o["rows"] = {"real": ours[0]["rows_real"], "imagined": ours[0]["rows_imagined"]}
-    result["sides"]["ours"] = o
-    print(f"[iteration] ours     full {fmt(o['full'])}; " + ", ".join(f"{p} {o[p]['median']:.3f}" for p in PHASES if p in o))
+    o = result["sides"]["ours"] = our_side(runs["ours"], infos["ours"], "ours    ")
     if baseline:
-        bl = runs["baseline"]
-        b = {"info": infos["baseline"], "full": summary([x["full"] for x in bl])}
-        for p in PHASES:
-            if p in bl[0]:
-                b[p] = summary([x[p] for x in bl])
-        result["sides"]["baseline"] = b
-        print(f"[iteration] baseline full {fmt(b['full'])}; " + ", ".join(f"{p} {b[p]['median']:.3f}" for p in PHASES if p in b))
+        b = result["sides"]["baseline"] = our_side(runs["baseline"], infos["baseline"], "baseline")
         result["ratios"] = {"ours_over_baseline_median": o["full"]["median"] / b["full"]["median"],
                             "ours_over_baseline_min": o["full"]["min"] / b["full"]["min"]}
         print(f"[iteration] ours / baseline {o['full']['median'] / b['full']['median']:.3f} (medians), "

@@ -5,7 +5,16 @@ from __future__ import annotations
 
 
 def make_agent(cfg, device):
-    """Build the agent named by ``cfg.algo`` for the task described by ``cfg.env``."""
+    """Build the agent named by ``cfg.algo`` for the task described by ``cfg.env``, with the
+    compute precision resolved from ``cfg.train.precision`` for ``device``."""
+    from dreamer_sac.utils.precision import resolve_precision
+
+    precision = resolve_precision(cfg.train.precision, device)
+    agent = _build_agent(cfg, device)
+    return agent.set_precision(precision)
+
+
+def _build_agent(cfg, device):
     env = cfg.env
     shape = dict(image_shape=env.image_shape, vector_dim=env.vector_dim, action_dim=env.action_dim)
     if cfg.algo == "dreamer-sac":

@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from dreamer_sac.utils.memory import keep_freed_memory
+from dreamer_sac.utils.precision import RESOLVED, autocast
 
 
 def obs_to_tensors(obs: Mapping[str, np.ndarray], device: torch.device) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -59,6 +60,8 @@ class Agent(nn.Module):
 
     algo: str = "agent"
     on_policy: bool = False
+    # resolved compute precision ("fp32" | "bf16"); make_agent sets it from train.precision
+    precision: str = "fp32"
 
     def __init__(self, device: torch.device):
         super().__init__()
@@ -71,6 +74,22 @@ class Agent(nn.Module):
     @property
     def device(self) -> torch.device:
         return self._device
+
+    def set_precision(self, precision: str) -> "Agent":
+        """Set the resolved compute precision ("fp32" or "bf16") of this agent and of every
+        submodule that has one (the world model: its training step, acting and imagination run
+        under bf16 autocast). Parameters stay float32, so checkpoints load in either precision."""
+        if precision not in RESOLVED:
+            raise ValueError(f"precision must be one of {list(RESOLVED)} (resolve 'auto' first), got {precision!r}")
+        self.precision = precision
+        for module in self.modules():
+            if module is not self and isinstance(getattr(type(module), "precision", None), str):
+                module.precision = precision
+        return self
+
+    def autocast(self):
+        """Context manager: bf16 autocast on this agent's device when its precision is bf16, else a no-op."""
+        return autocast(self.precision, self._device)
 
     def initial_state(self, n: int) -> Any:
         return None

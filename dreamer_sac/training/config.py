@@ -31,6 +31,12 @@ class TrainConfig:
     threads: int = field(default=0, metadata={"help": "torch CPU threads; 0 = auto: one thread when the simulator runs in "
                                                       "its own worker (async_env), else all cores. Two threads fighting "
                                                       "the simulator for 2 cores made updates ~10x slower."})
+    precision: str = field(default="auto", metadata={
+        "help": "Compute precision: fp32, or bf16 mixed precision (torch.autocast) for the world model's networks "
+                "in training, acting and imagination (parameters, optimiser state, losses and distribution math "
+                "stay float32). auto = bf16 on CUDA with bf16 support or a CPU with AMX-BF16, else fp32 "
+                "(docs/performance.md, Mixed precision).",
+        "choices": ["auto", "fp32", "bf16"]})
     deterministic: bool = field(default=False, metadata={"help": "torch.use_deterministic_algorithms (CUDA: slower; see docs/reliability.md)."})
     tensorboard: bool = field(default=True, metadata={"help": "Also write TensorBoard event files."})
 
@@ -66,6 +72,8 @@ class TrainConfig:
             raise ConfigError(f"train.replay_capacity={self.replay_capacity}: must hold at least 2 segments")
         if self.nonfinite not in ("stop", "skip"):
             raise ConfigError(f"train.nonfinite={self.nonfinite!r}: allowed values are ['stop', 'skip']")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise ConfigError(f"train.precision={self.precision!r}: allowed values are ['auto', 'fp32', 'bf16']")
         if self.final_eval_episodes is not None and self.final_eval_episodes < 0:
             raise ConfigError(f"train.final_eval_episodes={self.final_eval_episodes}: must be >= 0 or None")
         if self.keep_checkpoints < 1:

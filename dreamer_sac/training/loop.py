@@ -273,7 +273,8 @@ class Trainer:
 
         result = {"stop_reason": stop_reason, "counters": dict(counters), "final_eval": final,
                   "machine": machine_description(), "algo": self.cfg.algo, "preset": self.cfg.preset,
-                  "seed": self.cfg.seed}
+                  "seed": self.cfg.seed, "precision": getattr(self.agent, "precision", "fp32"),
+                  "precision_requested": self.cfg.train.precision}
         atomic_write_json(self.run_dir / "train_summary.json", json_safe(result))
         return result
 

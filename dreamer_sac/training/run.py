@@ -7,6 +7,7 @@ Run directory layout::
     RUN/tb/                  TensorBoard events (same names)
     RUN/checkpoints/ckpt_*/  safetensors weights + optimiser state + counters/RNG (latest -> newest)
     RUN/replay/              the real replay, chunked (for --resume)
+    RUN/run_info.json        resolved precision and device of the latest start (written before training)
     RUN/train_summary.json   counters and the final evaluation
 """
 
@@ -22,6 +23,7 @@ import torch
 
 from dreamer_sac.agents import make_agent
 from dreamer_sac.agents.base import resolve_device
+from dreamer_sac.utils.precision import resolve_precision
 from dreamer_sac.config import ConfigError
 from dreamer_sac.presets import Config, config_from_dict, machine_description, resolve
 from dreamer_sac.training.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, resolve_checkpoint
@@ -29,6 +31,7 @@ from dreamer_sac.training.loop import CHECKPOINT_DIR, Trainer, TrainingStopped, 
 from dreamer_sac.utils.atomic import atomic_write_json
 
 CONFIG_FILE = "config.json"
+RUN_INFO_FILE = "run_info.json"  # how this (latest) start of the run executes: resolved precision, device
 
 
 def default_run_dir(cfg: Config) -> Path:
@@ -67,6 +70,8 @@ def prepare(args) -> Tuple[Config, Path, bool]:
             raise ConfigError(f"--resume {run_dir}: it has no checkpoint yet; start it again without --resume")
         return cfg, run_dir, True
     cfg = resolve(args.algo, args.preset, args.set, seed=args.seed, device=args.device)
+    # an impossible precision for this device (bf16 on a CUDA card without it) fails before anything is written
+    resolve_precision(cfg.train.precision, resolve_device(cfg.device))
     run_dir = Path(args.out) if args.out else default_run_dir(cfg)
     if (run_dir / CONFIG_FILE).exists() or (run_dir / CHECKPOINT_DIR).exists():
         if not args.overwrite:
@@ -87,6 +92,11 @@ def main(args) -> int:
     print(f"[dreamer-sac] resolved config saved to {run_dir / CONFIG_FILE}:", flush=True)
     print(json.dumps(cfg.to_dict(), indent=None)[:4000], flush=True)
     agent = make_agent(cfg, device)
+    print(f"[dreamer-sac] precision: {agent.precision} (train.precision={cfg.train.precision} on {device}; "
+          f"saved in {run_dir / RUN_INFO_FILE} and train_summary.json)", flush=True)
+    atomic_write_json(run_dir / RUN_INFO_FILE, {"precision": agent.precision, "precision_requested": cfg.train.precision,
+                                                "device": str(device), "torch": torch.__version__,
+                                                "machine": machine_description(), "resumed": resume})
     counts = agent.parameter_counts()
     print(f"[dreamer-sac] trainable parameters: {sum(counts.values()):,} ({counts})", flush=True)
     trainer = Trainer(cfg, agent, run_dir, progress=not getattr(args, "no_progress", False),

@@ -6,6 +6,7 @@ docs/world_model.md for the layer list, the loss equations and the parameter cou
 
 from __future__ import annotations
 
+import functools
 from typing import Dict, Iterator, Optional, Tuple
 
 import torch
@@ -14,6 +15,7 @@ import torch.nn.functional as F
 
 from ..data import SequenceBatch
 from ..training.guards import check_finite
+from ..utils.precision import autocast
 from .config import GRAD_HEAD_GROUPS, WorldModelConfig
 from .distributions import make_bins, symexp, symlog, twohot_cross_entropy, twohot_decode
 from .networks import MLP, ImageDecoder, ImageEncoder, VectorDecoder, VectorEncoder, preprocess_image
@@ -30,6 +32,20 @@ HEAD_GROUP_MODULES: Dict[str, Tuple[str, ...]] = {
 REPRESENTATION_MODULES: Tuple[str, ...] = ("image_encoder", "vector_encoder", "rssm")
 
 
+def _mixed_precision(method):
+    """Run a WorldModel method under its compute precision (``self.precision``): bf16 autocast
+    for the networks; the outputs (states, predictions) are float32 either way."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        if self.precision == "fp32":
+            return method(self, *args, **kwargs)
+        with autocast(self.precision, self.device):
+            return method(self, *args, **kwargs)
+
+    return wrapper
+
+
 class WorldModel(nn.Module):
     """RSSM world model with image + vector observations and a continuous action.
 
@@ -39,6 +55,10 @@ class WorldModel(nn.Module):
         vector_dim: size of the vector observation (125 in the paper).
         action_dim: size of the continuous action (2).
     """
+
+    # compute precision of the networks, "fp32" or "bf16" (set by the agent from train.precision;
+    # see dreamer_sac/utils/precision.py). Parameters, optimiser state and losses are float32 always.
+    precision: str = "fp32"
 
     def __init__(self, cfg: WorldModelConfig, image_shape: Tuple[int, int, int], vector_dim: int, action_dim: int):
         super().__init__()
@@ -139,6 +159,7 @@ class WorldModel(nn.Module):
         embed = self.encode(image, vector)
         return self.rssm.observe(embed, action.to(dev, torch.float32), is_first.to(dev), sample=sample)
 
+    @_mixed_precision
     def obs_step(self, state: Optional[RSSMState], prev_action: torch.Tensor, image: torch.Tensor,
                  vector: torch.Tensor, is_first: torch.Tensor, sample: bool = True) -> RSSMState:
         """One filtering step for N envs while acting: image (N, C, H, W) uint8, vector (N, V),
@@ -154,6 +175,7 @@ class WorldModel(nn.Module):
         embed = self.encode(image, vector)
         return self.rssm.obs_step(state, prev_action, embed, is_first, sample=sample)
 
+    @_mixed_precision
     def imagine_step(self, state: RSSMState, action: torch.Tensor, sample: bool = True) -> RSSMState:
         """Next prior state p(z' | f(h, z, a)) (sampled) for any leading batch shape."""
         return self.rssm.img_step(state, action, sample=sample)
@@ -164,6 +186,7 @@ class WorldModel(nn.Module):
     def _head_input(self, feature: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return torch.cat([feature, action.to(feature.dtype)], -1)
 
+    @_mixed_precision
     def heads(self, feature: torch.Tensor, action: torch.Tensor) -> Dict[str, torch.Tensor]:
         """Expected r_eff, r_lane, r_term (two-hot decoded), their sum 'reward', and the
         continue probability 'cont'; each of shape feature.shape[:-1]."""
@@ -177,16 +200,19 @@ class WorldModel(nn.Module):
         out["reward"] = out["r_eff"] + out["r_lane"] + out["r_term"]
         return out
 
+    @_mixed_precision
     def reward(self, feature: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Total predicted reward E[R_eff] + E[R_lane] + E[R_term] (paper Eq. 6)."""
         x = self._head_input(feature, action)
         return (self.r_eff_head(x).squeeze(-1) + self.r_lane_head(x).squeeze(-1)
                 + twohot_decode(self.r_term_head(x), self.bins))
 
+    @_mixed_precision
     def cont(self, feature: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Continue probability p(c = 1 | s_t, a_t)."""
         return torch.sigmoid(self.cont_head(self._head_input(feature, action)).squeeze(-1))
 
+    @_mixed_precision
     def decode(self, feature: torch.Tensor) -> Dict[str, torch.Tensor]:
         """Reconstructions: 'image' in [-0.5, 0.5] space (add 0.5, * 255 for pixels), 'vector' (symexp'd)."""
         return {"image": self.image_decoder(feature), "vector": symexp(self.vector_decoder(feature))}
@@ -271,7 +297,8 @@ class WorldModel(nn.Module):
         (their sum) to scalar tensors; ``posterior`` has batch shape (B, T) (not detached);
         ``metrics`` are python floats.
         """
-        losses, post, mt = self._loss(batch, sample)
+        with autocast(self.precision, self.device):
+            losses, post, mt = self._loss(batch, sample)
         return losses, post, self._to_floats(mt)
 
     def train_step(self, batch: SequenceBatch) -> Tuple[RSSMState, Dict[str, float]]:
@@ -281,7 +308,10 @@ class WorldModel(nn.Module):
         and float metrics, including ``grad_norm`` (before clipping).
         """
         self.optimizer.zero_grad(set_to_none=True)
-        losses, post, mt = self._loss(batch)
+        # forward under the compute precision (bf16 autocast: convs / Linear in bf16, every loss
+        # term float32); backward outside autocast, as torch.autocast prescribes
+        with autocast(self.precision, self.device):
+            losses, post, mt = self._loss(batch)
         losses["total"].backward()
         max_norm = self.cfg.grad_clip if self.cfg.grad_clip > 0 else float("inf")
         params = [p for g in self.optimizer.param_groups for p in g["params"]]

@@ -55,7 +55,12 @@ class MLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.hidden(x)
-        return self.out(x) if self.out is not None else x
+        if self.out is None:
+            return x
+        # under bf16 autocast the output Linear computes in bf16; what leaves the MLP (logits,
+        # predictions, statistics) is float32, so the loss and distribution math runs in float32
+        y = self.out(x)
+        return y if y.dtype == torch.float32 else y.float()
 
 
 class ChannelLayerNorm(nn.Module):
@@ -123,13 +128,17 @@ class ImageEncoder(nn.Module):
 
     def _inference_weight(self, conv: nn.Conv2d) -> torch.Tensor:
         """Channels-last copy of ``conv.weight``, refreshed whenever the weight changed (its
-        version counter moves with every in-place update: optimiser steps, load_state_dict)."""
+        version counter moves with every in-place update: optimiser steps, load_state_dict).
+        Under bf16 autocast the copy is kept in bf16 (autocast would otherwise cast it per call)."""
         w = conv.weight
-        key = (w._version, w.data_ptr(), w.device, w.dtype)
+        dtype = w.dtype
+        if torch.is_autocast_enabled(w.device.type):
+            dtype = torch.get_autocast_dtype(w.device.type)
+        key = (w._version, w.data_ptr(), w.device, dtype)
         cache = self.__dict__.setdefault("_weight_cache", {})
         hit = cache.get(id(conv))
         if hit is None or hit[0] != key:
-            hit = (key, w.detach().contiguous(memory_format=torch.channels_last))
+            hit = (key, w.detach().to(dtype).contiguous(memory_format=torch.channels_last))
             cache[id(conv)] = hit
         return hit[1]
 
@@ -179,7 +188,8 @@ class ImageDecoder(nn.Module):
         x = self.proj(x).reshape(-1, *self.first_shape)
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
-        return self.deconvs(x).reshape(*lead, *self.image_shape)
+        out = self.deconvs(x).reshape(*lead, *self.image_shape)
+        return out if out.dtype == torch.float32 else out.float()  # float32 out of bf16 autocast
 
 
 class VectorEncoder(nn.Module):

@@ -163,7 +163,10 @@ class RSSM(nn.Module):
         return self.post_out.weight
 
     def _stats(self, raw: torch.Tensor) -> Dict[str, torch.Tensor]:
-        """Raw network output (..., stats_dim) -> {'logits'} or {'mean', 'std'}."""
+        """Raw network output (..., stats_dim) -> {'logits'} or {'mean', 'std'} (float32 even
+        when the network ran under bf16 autocast: sampling, KL and entropy math stay float32)."""
+        if raw.dtype != torch.float32:
+            raw = raw.float()
         if self.discrete:
             return {"logits": self.dist.reshape_logits(raw)}
         mean, std = self.dist.params(raw)

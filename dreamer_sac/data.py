@@ -94,3 +94,20 @@ class SequenceBatch:
 
 
 FIELDS = tuple(f.name for f in fields(SequenceBatch))
+
+
+def start_mask(batch: SequenceBatch) -> torch.Tensor:
+    """(B, T) weight of each row as an imagination start: 0 for the final observation of a
+    *terminated* episode, else 1.
+
+    The terminal flag sits on the transition row ``L-1`` and the terminal observation is row
+    ``L`` (``is_last``), so row ``t`` is a dead start when ``is_last[t]`` and ``terminated[t-1]``.
+    The reward and continue heads are never trained on such rows (they carry no transition), so
+    a rollout from there reads untrained heads. DreamerV3 weights every imagined step by the
+    continue *including* that of the start state, ``1 - is_terminal`` (Hafner et al., 2023,
+    arXiv:2301.04104, "Actor Critic Learning"). Row 0 cannot see its predecessor and always counts;
+    truncated episodes keep their final observation as a live start.
+    """
+    mask = torch.ones_like(batch.is_last)
+    mask[:, 1:] = 1.0 - batch.is_last[:, 1:] * batch.terminated[:, :-1]
+    return mask

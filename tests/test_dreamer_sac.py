@@ -13,6 +13,7 @@ from helpers import random_sequence_batch
 from dreamer_sac.agents import dreamer_sac as ds
 from dreamer_sac.agents.config import DreamerSACConfig, SACConfig
 from dreamer_sac.agents.dreamer_sac import DreamerSACAgent, build_sac_rows, real_transitions
+from dreamer_sac.data import start_mask
 from dreamer_sac.replay import SequenceReplay
 from dreamer_sac.world_model.config import WorldModelConfig
 
@@ -58,7 +59,10 @@ def test_imagined_rows_count_and_real_targets(monkeypatch):
     rows = build_sac_rows(agent.world_model, agent.sac, agent.cfg, post, batch)
     valid = (batch.is_last[:, :-1] == 0) & (batch.is_first[:, 1:] == 0)
     assert rows.n_real == int(valid.sum())
-    assert rows.n_imagined == B * T * 4  # every posterior state starts an H-step rollout
+    live = int(start_mask(batch).sum())
+    assert 0 < live < B * T, "the helper batch must hold terminal observations"
+    assert rows.n_starts_masked == B * T - live
+    assert rows.n_imagined == live * 4  # every live posterior state starts an H-step rollout
     assert rows.critic_feat.shape == (rows.n_real + rows.n_imagined, agent.world_model.feature_dim)
     assert rows.critic_feat.requires_grad is False  # SAC sees stop-gradient latents
     # Eq. 18 with V = 2: y = r + 0.99 c 2
@@ -66,14 +70,14 @@ def test_imagined_rows_count_and_real_targets(monkeypatch):
     torch.testing.assert_close(rows.critic_target[: rows.n_real], expected)
 
 
-@pytest.mark.parametrize("horizon,use_real,n_real_zero,n_imag", [(0, True, False, 0), (2, False, True, B * T * 2)])
-def test_horizon_zero_is_real_only_and_use_real_false_is_imagined_only(horizon, use_real, n_real_zero, n_imag):
+@pytest.mark.parametrize("horizon,use_real,n_real_zero,per_start", [(0, True, False, 0), (2, False, True, 2)])
+def test_horizon_zero_is_real_only_and_use_real_false_is_imagined_only(horizon, use_real, n_real_zero, per_start):
     agent = tiny_agent(horizon=horizon, use_real=use_real)
     batch = random_sequence_batch(B, T, IMAGE, 125, 2, seed=3)
     post, _ = agent.world_model.observe(batch.image, batch.vector, batch.action, batch.is_first)
     rows = build_sac_rows(agent.world_model, agent.sac, agent.cfg, post, batch)
     assert (rows.n_real == 0) == n_real_zero
-    assert rows.n_imagined == n_imag
+    assert rows.n_imagined == int(start_mask(batch).sum()) * per_start
     assert rows.critic_feat.shape[0] == rows.n_real + rows.n_imagined
 
 
@@ -157,3 +161,47 @@ def test_keep_freed_memory_switch(monkeypatch):
     assert keep_freed_memory() is False  # opt-out honoured
     monkeypatch.delenv("DREAMER_SAC_KEEP_FREED_MEMORY")
     assert keep_freed_memory() is sys.platform.startswith("linux")  # glibc accepts both mallopt calls
+
+
+def test_terminal_starts_are_masked_and_the_switch_restores_every_start():
+    """Issue 12, cause 2: no rollout starts at the final observation of a terminated episode."""
+    batch = random_sequence_batch(B, T, IMAGE, 125, 2, seed=2)
+    dead = (start_mask(batch) == 0)
+    # the dead starts are exactly the is_last rows whose previous row terminated
+    expected = torch.zeros(B, T, dtype=torch.bool)
+    expected[:, 1:] = (batch.is_last[:, 1:] > 0) & (batch.terminated[:, :-1] > 0)
+    assert torch.equal(dead, expected) and dead.any()
+    agent = tiny_agent(horizon=2)
+    post, _ = agent.world_model.observe(batch.image, batch.vector, batch.action, batch.is_first)
+    masked = build_sac_rows(agent.world_model, agent.sac, agent.cfg, post, batch)
+    # the imagined rows at k = 0 are the features of exactly the live starts, in order
+    feat = agent.world_model.feature(post).detach().reshape(B * T, -1)
+    k0 = masked.critic_feat[masked.n_real: masked.n_real + masked.n_imagined // 2]
+    torch.testing.assert_close(k0, feat[~dead.reshape(-1)])
+    agent.cfg.mask_terminal_starts = False
+    full = build_sac_rows(agent.world_model, agent.sac, agent.cfg, post, batch)
+    assert full.n_imagined == B * T * 2 and full.n_starts_masked == 0
+
+
+def test_reach_weighting_weighs_imagined_rows_by_the_product_of_earlier_continues(monkeypatch):
+    """Issue 12, cause 3: imagined row k weighs prod_{j<k} c_j; real rows weigh 1."""
+    agent = tiny_agent(horizon=3)
+    agent.cfg.imagined_weighting = "reach"
+    batch = random_sequence_batch(B, T, IMAGE, 125, 2, seed=4)
+    post, _ = agent.world_model.observe(batch.image, batch.vector, batch.action, batch.is_first)
+    conts = torch.tensor([0.5, 0.2, 0.9])
+
+    def heads(feat, action):  # continue 0.5, 0.2, 0.9 at k = 0, 1, 2 for every start
+        shape = feat.shape[:-1]
+        c = conts.view(-1, *([1] * (len(shape) - 1))).expand(shape)
+        return {"reward": torch.zeros(shape), "cont": c}
+
+    monkeypatch.setattr(agent.world_model, "heads", heads)
+    rows = build_sac_rows(agent.world_model, agent.sac, agent.cfg, post, batch)
+    n = rows.n_imagined // 3
+    assert torch.all(rows.weight[: rows.n_real] == 1.0)
+    imag = rows.weight[rows.n_real:].reshape(3, n)
+    for k, w in enumerate([1.0, 0.5, 0.5 * 0.2]):
+        torch.testing.assert_close(imag[k], torch.full((n,), w))
+    agent.cfg.imagined_weighting = "none"
+    assert build_sac_rows(agent.world_model, agent.sac, agent.cfg, post, batch).weight is None

@@ -104,10 +104,17 @@ def test_critic_loss_hand_computed():
     slow = torch.log(torch.tensor([[1.0, 1.0, 1.0], [3.0, 1.0, 1.0]]))
     returns = symexp(torch.tensor([0.5, -1.0]))
     w = torch.tensor([1.0, 0.5])
-    loss = critic_loss(logits, returns, slow, w, bins, slow_scale=1.0)
+    loss = critic_loss(logits, returns, slow, w, bins, slow_scale=1.0, mode="symexp_mean")
     assert loss.item() == pytest.approx((2.5 + 1.7) / 2 * LOG2, rel=1e-5)
-    loss0 = critic_loss(logits, returns, slow, w, bins, slow_scale=0.0)
+    loss0 = critic_loss(logits, returns, slow, w, bins, slow_scale=0.0, mode="symexp_mean")
     assert loss0.item() == pytest.approx((1.5 + 1.0) / 2 * LOG2, rel=1e-5)
+    # default "expected": two-hot in value space over symexp(bins) = [-(e-1), 0, e-1]
+    # row 0: R = symexp(.5) = e^.5 - 1 -> weight (e^.5 - 1)/(e - 1) = .37754 on bin 2: CE = (1 + .37754) log 2;
+    #        slow: uniform -> value 0 -> [0, 1, 0]: CE = log 2                    total 2.37754 log 2, w = 1
+    # row 1: R = -(e - 1) -> [1, 0, 0]: CE = 2 log 2; slow value -.4 (e - 1) -> [.4, .6, 0]: 1.4 log 2, w = .5
+    a = (math.exp(0.5) - 1) / (math.e - 1)
+    loss = critic_loss(logits, returns, slow, w, bins, slow_scale=1.0)
+    assert loss.item() == pytest.approx((2 + a + 1.7) / 2 * LOG2, rel=1e-5)
 
 
 def test_bounded_normal_actor_density_entropy_and_bounds():

@@ -153,6 +153,42 @@ def test_critic_fits_fixed_target():
     assert losses[-1] < 0.05 * losses[0], (losses[0], losses[-1])
 
 
+def test_row_weights_scale_the_critic_actor_and_alpha_losses_hand_computed():
+    """Weighted losses (issue 12, ``imagined_weighting='reach'``): mean over rows of w * term."""
+    torch.manual_seed(0)
+    sac = SAC(small_cfg(), F_DIM, A_DIM)
+    feat, action, _ = batch(4)
+    target = torch.tensor([1.0, -2.0, 0.5, 3.0])
+    w = torch.tensor([1.0, 0.5, 0.0, 0.25])
+    with torch.no_grad():
+        q1, q2 = sac.critic(feat, action)
+    expect = (w * 0.5 * ((q1 - target) ** 2 + (q2 - target) ** 2)).mean()
+    stats = sac.update_critic(feat, action, target, weight=w)
+    assert stats["critic_loss"].item() == pytest.approx(expect.item(), rel=1e-5)
+    # actor and alpha: all-zero weights give exactly zero losses and leave the actor unchanged
+    before = [p.detach().clone() for p in sac.actor.parameters()]
+    a_stats = sac.update_actor(feat, weight=torch.zeros(4))
+    assert a_stats["actor_loss"].item() == 0.0 and a_stats["alpha_loss"].item() == 0.0
+    assert all(torch.equal(p0, p1) for p0, p1 in zip(before, sac.actor.parameters()))
+
+
+def test_zero_weight_rows_do_not_change_the_critic_update():
+    torch.manual_seed(0)
+    feat, action, _ = batch(6)
+    target = torch.randn(6)
+    base = SAC(small_cfg(), F_DIM, A_DIM)
+    a, b = SAC(small_cfg(), F_DIM, A_DIM), SAC(small_cfg(), F_DIM, A_DIM)
+    a.load_state_dict(base.state_dict())
+    b.load_state_dict(base.state_dict())
+    w = torch.tensor([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+    a.update_critic(feat, action, target, weight=w)
+    # same gradient direction as the unweighted loss over the first three rows, at half the size
+    # (the weighted mean divides by 6 rows, the unweighted by 3); with Adam the step is identical
+    b.update_critic(feat[:3], action[:3], target[:3])
+    for pa, pb in zip(a.critic.parameters(), b.critic.parameters()):
+        torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6)
+
+
 def test_extra_critic_params_trained_by_critic_loss_only():
     torch.manual_seed(0)
     enc = nn.Linear(5, F_DIM)

@@ -11,6 +11,7 @@ from helpers import random_sequence_batch
 from dreamer_sac.world_model import (DiscreteLatent, GaussianLatent, ImageDecoder, ImageEncoder, RSSMState,
                                      WorldModel, WorldModelConfig, make_bins, symexp, symlog, twohot_decode,
                                      twohot_encode)
+from dreamer_sac.world_model.distributions import twohot_cross_entropy, twohot_encode_value, twohot_targets
 from dreamer_sac.world_model.networks import ChannelLayerNorm
 
 IMG = (3, 16, 16)
@@ -82,9 +83,54 @@ def test_symlog_symexp_and_twohot_roundtrip():
     # exact in symlog space: sum(w * bins) == symlog(x)
     assert torch.allclose((w * bins).sum(-1), symlog(x), atol=1e-5)
     # decode takes logits: log(w) reproduces w under softmax
-    dec = twohot_decode(torch.log(w), bins)
+    # symexp of the symlog-space mean inverts the encoding exactly ...
+    dec = twohot_decode(torch.log(w), bins, mode="symexp_mean")
     assert torch.allclose(dec, x, rtol=1e-4, atol=1e-4)
     assert dec[3].abs() < 1e-5 and torch.isclose(dec[0], torch.tensor(-40.0), rtol=1e-4)
+    # ... but its value-space expectation overshoots (symexp is convex): 0.3 -> 0.3035
+    dec = twohot_decode(torch.log(w), bins)
+    assert (dec.abs() > x.abs() + 1e-3)[[0, 2, 4, 5, 6, 7]].all()
+    # the value-space encoding pairs with the expectation decode: exact for point targets
+    wv = twohot_encode_value(x, bins)
+    assert torch.allclose(wv.sum(-1), torch.ones(8)) and ((wv > 0).sum(-1) <= 2).all()
+    torch.testing.assert_close((wv * symexp(bins)).sum(-1), x, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(twohot_decode(torch.log(wv), bins), x, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(twohot_targets(x, bins, "symexp_mean"), w)
+    torch.testing.assert_close(twohot_targets(x, bins), wv)
+
+
+def test_twohot_decode_of_a_mixture_is_its_mean_hand_computed():
+    """Issue 12, cause 1: P(crash) = p at R = -40, else R = 0. The mean is -40 p; the old decode
+    symexp(E[symlog R]) = symexp(-p * symlog 40) shrinks it (-0.45 instead of -4.0 at p = 0.1)."""
+    a = symlog(torch.tensor(40.0))
+    bins = torch.stack([-a, torch.tensor(0.0), a])  # bins exactly at symlog(-40), 0, symlog(40)
+    for p, mean, old in [(0.1, -4.0, -0.44966), (0.5, -20.0, -5.40312)]:
+        logits = torch.log(torch.tensor([p, 1.0 - p, 1e-30]))
+        assert torch.isclose(twohot_decode(logits, bins), torch.tensor(mean), atol=1e-4)
+        assert torch.isclose(twohot_decode(logits, bins, "symexp_mean"), torch.tensor(old), atol=1e-4)
+    # real head bins: the cross-entropy optimum for targets -40 (10%) / 0 (90%) is the mixture of
+    # their two-hot weights; it decodes to -4.0 exactly, and the symlog-space pair to -0.45
+    bins = make_bins(255, -20.0, 20.0)
+    for mode, expect in [("expected", -4.0), ("symexp_mean", -0.4497)]:
+        targets = twohot_targets(torch.tensor([-40.0, 0.0]), bins, mode)
+        w = 0.1 * targets[0] + 0.9 * targets[1]
+        torch.testing.assert_close(twohot_decode(torch.log(w), bins, mode), torch.tensor(expect), rtol=1e-3, atol=1e-4)
+        # and a head trained by cross-entropy on such samples gets there
+        logits = torch.zeros(255, requires_grad=True)
+        opt = torch.optim.Adam([logits], lr=0.1)
+        samples = torch.tensor([-40.0] * 10 + [0.0] * 90)
+        for _ in range(300):
+            opt.zero_grad()
+            twohot_cross_entropy(logits.expand(100, 255), samples, bins, mode).mean().backward()
+            opt.step()
+        assert abs(twohot_decode(logits.detach(), bins, mode).item() - expect) < 0.05 * abs(expect)
+    # a zero-initialised head (uniform over symmetric bins up to symexp(20) ~ 5e8) decodes to exactly 0
+    assert torch.equal(bins, -bins.flip(0))
+    assert twohot_decode(torch.zeros(4, 255), bins).abs().max() == 0.0
+    # computed in float32 from bf16 logits
+    assert twohot_decode(torch.zeros(2, 255, dtype=torch.bfloat16), bins).dtype == torch.float32
+    with pytest.raises(ValueError, match="mode"):
+        twohot_decode(torch.zeros(255), bins, mode="median")
     # out-of-range values clamp to the edge bin
     edge = twohot_encode(torch.tensor([30.0, -30.0]), bins)
     assert edge[0, -1] == 1.0 and edge[1, 0] == 1.0

@@ -78,6 +78,16 @@ class DreamerSACConfig:
             "choices": ("nstep", "1step"),
         },
     )
+    mask_terminal_starts: bool = field(
+        default=True,
+        metadata={"help": "Start no rollout from the final observation of a terminated episode, where the reward and "
+                          "continue heads were never trained (as the DreamerV3 baseline). The paper is silent; "
+                          "False = every posterior state starts one (the package before issue 12)."})
+    imagined_weighting: str = field(
+        default="none",
+        metadata={"help": "Weight of imagined transition k in the critic and actor losses: 'none' = 1 (paper), "
+                          "'reach' = prod_{j<k} c_j, the predicted probability that it is reached (DreamerV3-style).",
+                  "choices": ("none", "reach")})
 
     def validate(self) -> "DreamerSACConfig":
         _check_choices(self)

@@ -4,12 +4,16 @@ and short imagined rollouts started at every posterior state of the batch.
 One iteration (:meth:`DreamerSACAgent.update`):
 
 1. sample B segments of T rows from the real replay; update the world model on them;
-2. take the posterior state at EVERY (b, t), stop gradient, and roll out H steps through the
-   prior with the current actor, predicting reward (sum of the three heads) and continue, batched
-   over all B*T starts at once;
+2. take the posterior state at every (b, t) -- except the final observation of a terminated
+   episode, where the reward and continue heads were never trained (``mask_terminal_starts``;
+   the paper is silent) -- stop gradient, and roll out H steps through the prior with the current
+   actor, predicting reward (sum of the three heads, R_term decoded as the two-hot mixture's
+   mean) and continue, batched over all starts at once;
 3. critic rows = real transitions (one-step target, Eq. 18) U imagined transitions (n-step target
    to the end of the rollout, Eq. 19, or one-step for ablation A7);
-4. actor and alpha losses on the states of both sources; Polyak update of the target critics;
+4. actor and alpha losses on the states of both sources; Polyak update of the target critics.
+   Every row weighs 1 (the paper); ``imagined_weighting='reach'`` weighs imagined row k by
+   prod_{j<k} c_j in the critic, actor and alpha losses;
 5. the imagined data is local to this call and is discarded when it returns.
 
 Real : imagined = (B*(T-1) valid rows) : (B*T*H) ~ 1 : H by construction.
@@ -44,8 +48,9 @@ import torch
 from dreamer_sac.agents.base import Agent, obs_to_tensors
 from dreamer_sac.agents.config import DreamerSACConfig, SACConfig
 from dreamer_sac.agents.sac import SAC
-from dreamer_sac.agents.targets import imagined_nstep_targets, imagined_onestep_targets, one_step_target
-from dreamer_sac.data import SequenceBatch
+from dreamer_sac.agents.targets import (imagined_nstep_targets, imagined_onestep_targets, one_step_target,
+                                        rollout_weights)
+from dreamer_sac.data import SequenceBatch, start_mask
 from dreamer_sac.world_model.config import WorldModelConfig
 from dreamer_sac.world_model.model import WorldModel
 
@@ -62,6 +67,8 @@ class SACRows:
     n_imagined: int
     imagined_reward: Optional[torch.Tensor] = None  # (H, N) for metrics
     imagined_cont: Optional[torch.Tensor] = None
+    weight: Optional[torch.Tensor] = None  # per critic/actor row; None = 1 (the paper)
+    n_starts_masked: int = 0  # posterior states not used as rollout starts (terminal observations)
 
 
 def real_transitions(feat: torch.Tensor, batch: SequenceBatch) -> Tuple[torch.Tensor, ...]:
@@ -110,8 +117,8 @@ def build_sac_rows(world_model: WorldModel, sac: SAC, cfg: DreamerSACConfig, pos
     feat = world_model.feature(posterior).detach()  # (B, T, F); SAC sees stop-gradient latents
     B, T, F = feat.shape
     parts_feat, parts_action, parts_target = [], [], []
-    n_real = n_imag = 0
-    imag_reward = imag_cont = None
+    n_real = n_imag = n_masked = 0
+    imag_reward = imag_cont = weight = None
     if cfg.use_real:
         with timer("real_targets"):
             s, a, r, c, s_next = real_transitions(feat, batch)
@@ -123,6 +130,12 @@ def build_sac_rows(world_model: WorldModel, sac: SAC, cfg: DreamerSACConfig, pos
     if cfg.horizon > 0:
         with timer("imagination"):
             start = posterior.detach().flatten() if hasattr(posterior, "flatten") else posterior
+            if cfg.mask_terminal_starts:
+                # no rollout from the final observation of a terminated episode (untrained heads there)
+                keep = start_mask(batch).reshape(-1).to(feat.device) > 0.5
+                n_masked = int(keep.numel() - keep.sum())
+                if n_masked:
+                    start = start[keep]
             ifeat, iaction, ireward, icont = imagine(world_model, sac, start, cfg.horizon)
             if cfg.td_target == "nstep":
                 # Eq. 19 bootstraps from V(s_H) only: evaluate the soft value there alone (the
@@ -139,6 +152,9 @@ def build_sac_rows(world_model: WorldModel, sac: SAC, cfg: DreamerSACConfig, pos
         parts_target.append(y.reshape(H * N))
         n_imag = H * N
         imag_reward, imag_cont = ireward, icont
+        if cfg.imagined_weighting == "reach":  # w_k = prod_{j<k} c_j: imagined after a predicted end counts less
+            imag_weight = rollout_weights(icont).reshape(H * N)
+            weight = torch.cat([torch.ones(n_real, device=feat.device, dtype=imag_weight.dtype), imag_weight])
     critic_feat = torch.cat(parts_feat) if len(parts_feat) > 1 else parts_feat[0]
     return SACRows(
         critic_feat=critic_feat,
@@ -146,6 +162,7 @@ def build_sac_rows(world_model: WorldModel, sac: SAC, cfg: DreamerSACConfig, pos
         critic_target=torch.cat(parts_target) if len(parts_target) > 1 else parts_target[0],
         actor_feat=critic_feat,  # the states of both sources
         n_real=n_real, n_imagined=n_imag, imagined_reward=imag_reward, imagined_cont=imag_cont,
+        weight=weight, n_starts_masked=n_masked,
     )
 
 
@@ -197,11 +214,12 @@ class DreamerSACAgent(Agent):
                                                         self.device, timer)
         rows = build_sac_rows(self.world_model, self.sac, self.cfg, posterior, batch, timer)
         sac_metrics = self.sac.update(rows.critic_feat, rows.critic_action, rows.critic_target, rows.actor_feat,
-                                      timer=timer)
+                                      timer=timer, critic_weight=rows.weight, actor_weight=rows.weight)
         metrics = {f"wm/{k}": v for k, v in wm_metrics.items()}
         metrics.update({f"sac/{k}": v for k, v in sac_metrics.items()})
         metrics["sac/real_rows"] = float(rows.n_real)
         metrics["sac/imagined_rows"] = float(rows.n_imagined)
+        metrics["sac/masked_starts"] = float(rows.n_starts_masked)
         if rows.imagined_reward is not None:
             stats = torch.stack([rows.imagined_reward.mean(), rows.imagined_cont.mean()]).tolist()
             metrics["imagine/reward_mean"], metrics["imagine/cont_mean"] = stats

@@ -53,11 +53,10 @@ from dreamer_sac.agents.dreamer_sac import world_model_step
 from dreamer_sac.agents.baselines_config import DreamerV3Config
 from dreamer_sac.agents.sac import mlp
 from dreamer_sac.agents.targets import ReturnNormalizer, lambda_returns, rollout_weights
-from dreamer_sac.data import SequenceBatch
+from dreamer_sac.data import SequenceBatch, start_mask
 from dreamer_sac.training.guards import NonFiniteError, check_finite
 from dreamer_sac.world_model.config import WorldModelConfig
-from dreamer_sac.world_model.distributions import (make_bins, twohot_cross_entropy, twohot_decode, twohot_encode,
-                                                    twohot_mean)
+from dreamer_sac.world_model.distributions import make_bins, twohot_cross_entropy, twohot_decode
 from dreamer_sac.world_model.model import WorldModel
 from dreamer_sac.world_model.rssm import RSSMState
 
@@ -79,22 +78,6 @@ _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 # ============================================================================ pure math
-def start_mask(batch: SequenceBatch) -> Tensor:
-    """(B, T) weight of each start state: 0 for the final observation of a *terminated* episode.
-
-    DreamerV3 weights every imagined step by the cumulative continue *including* that of the start
-    state, ``1 - is_terminal`` (Hafner et al., 2023, arXiv:2301.04104, "Actor Critic Learning";
-    its ``is_terminal`` sits on the terminal observation). In this repository's layout
-    (:mod:`dreamer_sac.data`) the terminal flag is on the transition row ``L-1`` and the terminal
-    observation is row ``L`` (``is_last``), so row ``t`` is a dead start when ``is_last[t]`` and
-    ``terminated[t-1]``. Row 0 cannot see its predecessor and always counts; truncated episodes
-    keep their final observation as a live start.
-    """
-    mask = torch.ones_like(batch.is_last)
-    mask[:, 1:] = 1.0 - batch.is_last[:, 1:] * batch.terminated[:, :-1]
-    return mask
-
-
 def continue_weights(conts: Tensor, start: Optional[Tensor] = None) -> Tensor:
     """Loss weight of imagined step ``k``: ``w_k = start * prod_{j<k} c_j`` (``w_0 = start``), detached.
 
@@ -131,7 +114,7 @@ def actor_loss(log_prob: Tensor, entropy: Tensor, returns: Tensor, values: Tenso
 
 
 def critic_loss(logits: Tensor, returns: Tensor, slow_logits: Tensor, weights: Tensor, bins: Tensor,
-                slow_scale: float) -> Tensor:
+                slow_scale: float, mode: str = "expected") -> Tensor:
     """DreamerV3 critic loss (Hafner et al., 2023, arXiv:2301.04104, Sec. "Actor Critic Learning", critic)::
 
         L = mean_k w_k * ( CE(logits_k, twohot(symlog R_k))
@@ -140,14 +123,15 @@ def critic_loss(logits: Tensor, returns: Tensor, slow_logits: Tensor, weights: T
     The second term is DreamerV3's regulariser towards the slow (EMA) critic's prediction
     (``critic_slowreg = logprob``: the two-hot of the slow critic's mean, in symlog space).
     ``logits``/``slow_logits`` (..., K); ``returns``/``weights`` (...); ``bins`` (K,) in symlog space.
-    Targets are constants.
+    Targets are constants. ``mode`` (``world_model.twohot_decode``) picks the two-hot encoding
+    and decode pair: ``"expected"`` encodes R and the slow critic's decoded value in value space
+    (unbiased mean, issue 12), ``"symexp_mean"`` in symlog space as written above.
     """
     assert logits.shape == slow_logits.shape, f"logits {tuple(logits.shape)} vs slow_logits {tuple(slow_logits.shape)}"
     assert returns.shape == weights.shape == logits.shape[:-1], (
         f"returns {tuple(returns.shape)} and weights {tuple(weights.shape)} must be logits.shape[:-1]={tuple(logits.shape[:-1])}")
-    ce = twohot_cross_entropy(logits, returns.detach(), bins)
-    slow_target = twohot_encode(twohot_mean(slow_logits.detach(), bins), bins)
-    ce_slow = -(slow_target * torch.log_softmax(logits, dim=-1)).sum(-1)
+    ce = twohot_cross_entropy(logits, returns.detach(), bins, mode)
+    ce_slow = twohot_cross_entropy(logits, twohot_decode(slow_logits.detach(), bins, mode), bins, mode)
     return (weights.detach() * (ce + slow_scale * ce_slow)).mean()
 
 
@@ -300,9 +284,10 @@ class DreamerV3Agent(Agent):
 
     # ------------------------------------------------------------------ learning
     def value(self, feat: Tensor, slow: bool = False) -> Tensor:
-        """Decoded expected value ``symexp(E[bin])`` of the online (or slow) critic, (...)."""
+        """Decoded value of the online (or slow) critic, (...): ``sum_i p_i symexp(b_i)`` by default
+        (``world_model.twohot_decode``; the same decode as the R_term head)."""
         net = self.slow_critic if slow else self.critic
-        return twohot_decode(net(feat), self.critic_bins)
+        return twohot_decode(net(feat), self.critic_bins, self.world_model.cfg.twohot_decode)
 
     @torch.no_grad()
     def update_slow_critic(self) -> None:
@@ -355,7 +340,8 @@ class DreamerV3Agent(Agent):
             logits = self.critic(feat)
             with torch.no_grad():
                 slow_logits = self.slow_critic(feat)
-            c_loss = critic_loss(logits, returns, slow_logits, weights, self.critic_bins, cfg.slow_critic_scale)
+            c_loss = critic_loss(logits, returns, slow_logits, weights, self.critic_bins, cfg.slow_critic_scale,
+                                 self.world_model.cfg.twohot_decode)
             self.critic_opt.zero_grad(set_to_none=True)
             c_loss.backward()
             c_norm = self._clip(self.critic.parameters())

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import copy
 import math
-from typing import Dict, Iterable, List, Tuple
+from typing import Dict, Iterable, List, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -195,7 +195,7 @@ class SAC(nn.Module):
         return torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
 
     def update(self, critic_feat: Tensor, critic_action: Tensor, critic_target: Tensor, actor_feat: Tensor,
-               timer=None) -> Dict[str, float]:
+               timer=None, critic_weight: Optional[Tensor] = None, actor_weight: Optional[Tensor] = None) -> Dict[str, float]:
         """One SAC step (Algorithm 1, lines "Update critics" .. "Soft-update target critics").
 
         Args:
@@ -204,6 +204,8 @@ class SAC(nn.Module):
             critic_action: (B, A) actions taken in those rows.
             critic_target: (B,) targets y (Eq. 18 / 19), treated as constants.
             actor_feat: (M, F) states for the actor and alpha losses (detached here).
+            critic_weight, actor_weight: optional (B,) / (M,) per-row loss weights, treated as
+                constants (e.g. the probability that an imagined row is reached); None = 1.
         Returns:
             floats: critic_loss, actor_loss, alpha_loss, alpha (before the alpha step), entropy,
             q_mean, q_std, target_mean, critic_grad_norm, actor_grad_norm (pre-clip norms).
@@ -215,21 +217,25 @@ class SAC(nn.Module):
         assert critic_target.shape == (B,), f"critic_target must be ({B},), got {tuple(critic_target.shape)}"
         assert actor_feat.dim() == 2 and actor_feat.shape[1] == self.feature_dim, (
             f"actor_feat must be (M, {self.feature_dim}), got {tuple(actor_feat.shape)}")
+        assert critic_weight is None or critic_weight.shape == (B,), f"critic_weight must be ({B},)"
+        assert actor_weight is None or actor_weight.shape == actor_feat.shape[:1], f"actor_weight must be ({actor_feat.shape[0]},)"
 
         timer = timer or _no_timer
         with timer("critic"):
-            critic_stats = self.update_critic(critic_feat, critic_action, critic_target)
+            critic_stats = self.update_critic(critic_feat, critic_action, critic_target, critic_weight)
         with timer("actor"):
-            actor_stats = self.update_actor(actor_feat)
+            actor_stats = self.update_actor(actor_feat, actor_weight)
         stats = torch.stack([*critic_stats.values(), *actor_stats.values()]).tolist()  # the single host sync
         return dict(zip([*critic_stats, *actor_stats], stats))
 
-    def update_critic(self, critic_feat: Tensor, critic_action: Tensor, critic_target: Tensor) -> Dict[str, Tensor]:
-        """(a) Twin-critic regression 0.5 [(Q1 - y)^2 + (Q2 - y)^2], equal weight per row; returns
-        0-dim tensors (no host sync)."""
+    def update_critic(self, critic_feat: Tensor, critic_action: Tensor, critic_target: Tensor,
+                      weight: Optional[Tensor] = None) -> Dict[str, Tensor]:
+        """(a) Twin-critic regression mean_rows w 0.5 [(Q1 - y)^2 + (Q2 - y)^2] (w = 1: equal weight
+        per row, the paper); returns 0-dim tensors (no host sync)."""
         y = critic_target.detach().clone()  # clone: also accepts inference-mode tensors
         q1, q2 = self.critic(critic_feat, critic_action)
-        critic_loss = 0.5 * ((q1 - y).pow(2) + (q2 - y).pow(2)).mean()
+        per_row = 0.5 * ((q1 - y).pow(2) + (q2 - y).pow(2))
+        critic_loss = (per_row if weight is None else weight.detach().clone() * per_row).mean()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         critic_norm = self._clip(self._critic_params)
@@ -239,14 +245,17 @@ class SAC(nn.Module):
         return {"critic_loss": critic_loss.detach(), "q_mean": q1.mean(), "q_std": q1.std(correction=0),
                 "target_mean": y.mean(), "critic_grad_norm": critic_norm.detach()}
 
-    def update_actor(self, actor_feat: Tensor) -> Dict[str, Tensor]:
-        """(b) actor, (c) temperature, (d) Polyak target update; returns 0-dim tensors."""
+    def update_actor(self, actor_feat: Tensor, weight: Optional[Tensor] = None) -> Dict[str, Tensor]:
+        """(b) actor, (c) temperature, (d) Polyak target update; returns 0-dim tensors. ``weight``
+        (M,) scales each state's term of the actor and temperature losses (None = 1)."""
         # (b) actor: alpha log pi - min Q on detached states; gradients reach the actor only.
         feat = actor_feat.detach()
+        w = None if weight is None else weight.detach().clone()
         alpha = self.alpha
         action, log_prob = self.actor(feat)
         a_q1, a_q2 = self.critic(feat, action)
-        actor_loss = (alpha * log_prob - torch.minimum(a_q1, a_q2)).mean()
+        per_state = alpha * log_prob - torch.minimum(a_q1, a_q2)
+        actor_loss = (per_state if w is None else w * per_state).mean()
         grads = torch.autograd.grad(actor_loss, self._actor_params)
         for p, g in zip(self._actor_params, grads):
             p.grad = g
@@ -257,7 +266,8 @@ class SAC(nn.Module):
 
         # (c) temperature: -log_alpha (log pi + target_entropy), policy term detached.
         lp = log_prob.detach()
-        alpha_loss = -(self.log_alpha * (lp + self.target_entropy)).mean()
+        alpha_term = lp + self.target_entropy
+        alpha_loss = -(self.log_alpha * (alpha_term if w is None else w * alpha_term)).mean()
         self.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.backward()
         self.alpha_opt.step()

@@ -146,8 +146,8 @@ def imagined_onestep_targets(rewards: Tensor, conts: Tensor, soft_values: Tensor
 def rollout_weights(conts: Tensor) -> Tensor:
     """Probability that transition ``k`` of a rollout is reached: ``w_k = prod_{j<k} c_j`` (w_0 = 1).
 
-    Not used by the paper's critic loss (equal weight per imagined transition); provided for callers
-    that want to mask transitions imagined after a predicted termination (DreamerV3 weighting).
+    The paper's critic loss weighs every imagined transition equally; Dreamer-SAC uses this weight
+    with ``dreamer_sac.imagined_weighting='reach'`` and the DreamerV3 baseline always (DreamerV3).
     """
     return torch.cat([torch.ones_like(conts[:1]), torch.cumprod(conts[:-1], dim=0)], dim=0)
 

@@ -59,6 +59,13 @@ class WorldModelConfig:
     reward_bins: int = field(default=255, metadata={"help": "Number of two-hot bins of the R_term head."})
     bins_low: float = field(default=-20.0, metadata={"help": "Lowest bin, in symlog space."})
     bins_high: float = field(default=20.0, metadata={"help": "Highest bin, in symlog space."})
+    twohot_decode: str = field(
+        default="expected",
+        metadata={"help": "How two-hot heads (R_term, the DreamerV3 baseline's critic) are decoded: 'expected' = "
+                          "sum_i p_i symexp(b_i), the mixture's mean (current DreamerV3 code; issue 12); "
+                          "'symexp_mean' = symexp(sum_i p_i b_i), biased towards the larger mode (the package's "
+                          "decode before issue 12). The paper is silent.",
+                  "choices": ["expected", "symexp_mean"]})
     # --- gradient routing (ablations A5/A6) ------------------------------------------------------
     grad_heads: Tuple[str, ...] = field(
         default=GRAD_HEAD_GROUPS,
@@ -132,6 +139,8 @@ class WorldModelConfig:
             raise ValueError(f"WorldModelConfig.min_std must be > 0, got {self.min_std!r}")
         if self.reward_bins < 2:
             raise ValueError(f"WorldModelConfig.reward_bins must be >= 2, got {self.reward_bins!r}")
+        if self.twohot_decode not in ("expected", "symexp_mean"):
+            raise ValueError(f"WorldModelConfig.twohot_decode must be 'expected' or 'symexp_mean', got {self.twohot_decode!r}")
         if not self.bins_low < self.bins_high:
             raise ValueError(f"WorldModelConfig.bins_low must be < bins_high, got {self.bins_low!r} >= {self.bins_high!r}")
         scale_fields = ("free_nats", "kl_dyn_scale", "kl_rep_scale", "image_loss_scale", "vector_loss_scale", "reward_eff_scale",

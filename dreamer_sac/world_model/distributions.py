@@ -22,6 +22,9 @@ __all__ = [
     "make_bins",
     "twohot_encode",
     "twohot_decode",
+    "twohot_encode_value",
+    "twohot_targets",
+    "bin_values",
     "twohot_mean",
     "twohot_cross_entropy",
     "DiscreteLatent",
@@ -43,8 +46,49 @@ def symexp(x: torch.Tensor) -> torch.Tensor:
 
 
 def make_bins(num: int, low: float, high: float, device=None, dtype=torch.float32) -> torch.Tensor:
-    """``num`` equally spaced bin centres in symlog space (DreamerV3 uses 255 bins in [-20, 20])."""
-    return torch.linspace(low, high, num, device=device, dtype=dtype)
+    """``num`` equally spaced bin centres in symlog space (DreamerV3 uses 255 bins in [-20, 20]).
+
+    When ``low == -high`` the bins are made exactly antisymmetric (``linspace`` alone is off by
+    float rounding), so a uniform two-hot distribution decodes to exactly 0."""
+    bins = torch.linspace(low, high, num, device=device, dtype=dtype)
+    if low == -high:
+        bins = 0.5 * (bins - bins.flip(0))
+    return bins
+
+
+def _interpolate_twohot(x: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """Weights over the increasing ``grid`` that put ``x`` (clamped to the grid) between its two
+    nearest points, linearly, so that ``sum(w * grid) == x``; shape ``x.shape + (len(grid),)``."""
+    K = grid.shape[0]
+    x = x.to(grid.dtype).clamp(grid[0], grid[-1])
+    below = (torch.searchsorted(grid, x.contiguous(), right=True) - 1).clamp(0, K - 2)
+    above = below + 1
+    g_lo, g_hi = grid[below], grid[above]
+    w_hi = ((x - g_lo) / (g_hi - g_lo)).clamp(0.0, 1.0)
+    out = torch.zeros(*x.shape, K, device=x.device, dtype=grid.dtype)
+    out.scatter_(-1, below.unsqueeze(-1), (1.0 - w_hi).unsqueeze(-1))
+    out.scatter_add_(-1, above.unsqueeze(-1), w_hi.unsqueeze(-1))
+    return out
+
+
+def bin_values(bins: torch.Tensor) -> torch.Tensor:
+    """``symexp(bins)`` in float32, made exactly antisymmetric when the bins are symmetric."""
+    bins = bins.to(torch.float32)
+    values = symexp(bins)
+    if torch.allclose(bins, -bins.flip(0), rtol=0.0, atol=1e-5):
+        values = 0.5 * (values - values.flip(0))
+    return values
+
+
+def twohot_encode_value(x: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
+    """Two-hot weights of the raw value ``x`` interpolated in *value* space between the bins'
+    values ``symexp(b_i)``: ``sum(w * symexp(bins)) == x`` exactly (within the bin range).
+
+    The target of ``twohot_cross_entropy(..., mode="expected")``: the cross-entropy optimum is
+    ``p = E[w(x)]``, so the decode ``sum_i p_i symexp(b_i) = E[x]`` is the unbiased mean of any
+    target distribution -- a point target and a crash/no-crash mixture alike (issue 12).
+    """
+    return _interpolate_twohot(x, bin_values(bins).to(bins.device))
 
 
 def twohot_encode(x: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
@@ -54,16 +98,7 @@ def twohot_encode(x: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
     are clamped to the edge bins. Returns ``x.shape + (len(bins),)``, rows summing to one, with
     the weight split linearly between the two nearest bins so that ``sum(w * bins) == x``.
     """
-    K = bins.shape[0]
-    x = x.to(bins.dtype).clamp(bins[0], bins[-1])
-    below = (torch.searchsorted(bins, x.contiguous(), right=True) - 1).clamp(0, K - 2)
-    above = below + 1
-    b_lo, b_hi = bins[below], bins[above]
-    w_hi = ((x - b_lo) / (b_hi - b_lo)).clamp(0.0, 1.0)
-    out = torch.zeros(*x.shape, K, device=x.device, dtype=bins.dtype)
-    out.scatter_(-1, below.unsqueeze(-1), (1.0 - w_hi).unsqueeze(-1))
-    out.scatter_add_(-1, above.unsqueeze(-1), w_hi.unsqueeze(-1))
-    return out
+    return _interpolate_twohot(x, bins)
 
 
 def twohot_mean(logits: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
@@ -71,15 +106,63 @@ def twohot_mean(logits: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
     return (torch.softmax(logits, dim=-1) * bins).sum(-1)
 
 
-def twohot_decode(logits: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
-    """Prediction of a two-hot head: ``symexp(E[bin])`` (DreamerV3, Hafner et al. 2023)."""
-    return symexp(twohot_mean(logits, bins))
+def twohot_decode(logits: torch.Tensor, bins: torch.Tensor, mode: str = "expected") -> torch.Tensor:
+    """Prediction of a two-hot head over symlog-spaced ``bins``.
+
+    ``mode="expected"`` (default): the expectation in value space, ``sum_i p_i * symexp(b_i)``
+    -- the mean of the predicted mixture, as the current DreamerV3 code decodes. Unbiased for a
+    mixture: with P(crash) = 0.1 at R = -40 and 0.9 at R = 0 it returns -4.0.
+
+    ``mode="symexp_mean"``: ``symexp(sum_i p_i * b_i)``, the transform of the symlog-space mean
+    (the first DreamerV3 paper's formula; this package's decode until issue 12). It shrinks a
+    mixture towards its larger mode: the example above decodes to symexp(0.1 * symlog(-40))
+    = -0.45, so rare large penalties (crashes) are under-priced ~10x.
+
+    The sum runs symmetrically (pairs ``i`` and ``K-1-i`` first) over value bins made exactly
+    antisymmetric when ``bins`` are symmetric, so a uniform distribution (a zero-initialised head)
+    decodes to exactly 0 despite values up to symexp(20) ~ 5e8 at the edges.
+    Computed in float32 whatever the logits' dtype.
+    """
+    probs = torch.softmax(logits.float(), dim=-1)
+    bins = bins.to(probs.device, torch.float32)
+    if mode == "symexp_mean":
+        return symexp((probs * bins).sum(-1))
+    _check_mode(mode)
+    values = bin_values(bins)
+    K = bins.shape[0]
+    m = K // 2
+    if torch.equal(values, -values.flip(0)):  # symmetric bins: pairwise sum, exact 0 for a uniform head
+        lo = (probs[..., :m] * values[:m]).flip(-1)
+        hi = probs[..., K - m:] * values[K - m:]
+        out = (lo + hi).sum(-1)
+        if K % 2:
+            out = out + probs[..., m] * values[m]
+        return out
+    return (probs * values).sum(-1)
 
 
-def twohot_cross_entropy(logits: torch.Tensor, target: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy of the head's logits against ``twohot(symlog(target))``; shape ``target.shape``."""
-    weights = twohot_encode(symlog(target), bins)
-    return -(weights * torch.log_softmax(logits, dim=-1)).sum(-1)
+def _check_mode(mode: str) -> None:
+    if mode not in ("expected", "symexp_mean"):
+        raise ValueError(f"two-hot mode={mode!r}: allowed values are 'expected', 'symexp_mean'")
+
+
+def twohot_targets(target: torch.Tensor, bins: torch.Tensor, mode: str = "expected") -> torch.Tensor:
+    """Two-hot weights of a raw target under a decode ``mode``: interpolated in value space for
+    ``"expected"`` (:func:`twohot_encode_value`), in symlog space for ``"symexp_mean"``
+    (``twohot_encode(symlog(target))``, DreamerV3's original encoding). Each pairs with the decode
+    of the same name so that a point target decodes back to itself."""
+    if mode == "symexp_mean":
+        return twohot_encode(symlog(target), bins)
+    _check_mode(mode)
+    return twohot_encode_value(target, bins)
+
+
+def twohot_cross_entropy(logits: torch.Tensor, target: torch.Tensor, bins: torch.Tensor,
+                         mode: str = "expected") -> torch.Tensor:
+    """Cross-entropy of the head's logits against :func:`twohot_targets` of the raw ``target``;
+    shape ``target.shape``. Computed in float32."""
+    weights = twohot_targets(target.float(), bins.float(), mode)
+    return -(weights * torch.log_softmax(logits.float(), dim=-1)).sum(-1)
 
 
 # ---------------------------------------------------------------------------------------------

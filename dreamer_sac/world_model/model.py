@@ -194,7 +194,7 @@ class WorldModel(nn.Module):
         out = {
             "r_eff": self.r_eff_head(x).squeeze(-1),
             "r_lane": self.r_lane_head(x).squeeze(-1),
-            "r_term": twohot_decode(self.r_term_head(x), self.bins),
+            "r_term": twohot_decode(self.r_term_head(x), self.bins, self.cfg.twohot_decode),
             "cont": torch.sigmoid(self.cont_head(x).squeeze(-1)),
         }
         out["reward"] = out["r_eff"] + out["r_lane"] + out["r_term"]
@@ -205,7 +205,7 @@ class WorldModel(nn.Module):
         """Total predicted reward E[R_eff] + E[R_lane] + E[R_term] (paper Eq. 6)."""
         x = self._head_input(feature, action)
         return (self.r_eff_head(x).squeeze(-1) + self.r_lane_head(x).squeeze(-1)
-                + twohot_decode(self.r_term_head(x), self.bins))
+                + twohot_decode(self.r_term_head(x), self.bins, self.cfg.twohot_decode))
 
     @_mixed_precision
     def cont(self, feature: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -257,7 +257,7 @@ class WorldModel(nn.Module):
         raw["r_eff"] = masked_mean((eff_pred - b.r_eff).pow(2))
         raw["r_lane"] = masked_mean((lane_pred - b.r_lane).pow(2))
         term_logits = self.r_term_head(xr)
-        raw["r_term"] = masked_mean(twohot_cross_entropy(term_logits, b.r_term, self.bins))
+        raw["r_term"] = masked_mean(twohot_cross_entropy(term_logits, b.r_term, self.bins, cfg.twohot_decode))
         cont_logit = self.cont_head(self._head_input(inp["cont"], b.action)).squeeze(-1)
         cont_target = b.cont
         raw["cont"] = masked_mean(F.binary_cross_entropy_with_logits(cont_logit, cont_target, reduction="none"))
@@ -277,7 +277,7 @@ class WorldModel(nn.Module):
             mt["kl"] = kl_rep.detach().mean()
             mt["post_entropy"] = self.rssm.entropy(post).mean()
             mt["prior_entropy"] = self.rssm.entropy(prior).mean()
-            r_pred = eff_pred + lane_pred + twohot_decode(term_logits, self.bins)
+            r_pred = eff_pred + lane_pred + twohot_decode(term_logits, self.bins, self.cfg.twohot_decode)
             mt["reward_mae"] = masked_mean((r_pred - b.reward).abs())
             mt["cont_acc"] = masked_mean(((cont_logit > 0).float() == cont_target).float())
         return losses, post, mt

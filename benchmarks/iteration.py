@@ -11,6 +11,8 @@ is the real one and nothing is learned.
     python benchmarks/iteration.py --image-size 84 --out benchmarks/results/iteration_84.json
     # scaling of the iteration with the horizon H and the batch size B
     python benchmarks/iteration.py --scaling --out benchmarks/results/scaling_64.json
+    # float32 vs bf16 mixed precision (issue 15) at the cpu and the paper sizes, fresh processes A B A B
+    python benchmarks/iteration.py --precision both --sizes cpu paper --fresh --out benchmarks/results/precision.json
 
 Method: every side runs in its own long-lived worker process (ours in this interpreter's
 environment, SheepRL in ``.bench_env``), built and warmed up once; the driver then asks them in
@@ -206,7 +208,8 @@ def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), devi
     counts["total"] = counts["world_model"] + counts["sac"]
     import dreamer_sac
 
-    info = {"package": str(Path(dreamer_sac.__file__).parent), "device": device,
+    info = {"package": str(Path(dreamer_sac.__file__).parent), "device": device, "precision": agent.precision,
+            "precision_requested": cfg.train.precision,
             "device_name": torch.cuda.get_device_name(0) if agent.device.type == "cuda" else "cpu", "preset": preset, "sets": list(sets), "threads": torch.get_num_threads(), "params": counts, "variants": list(variants),
             "image_shape": list(env.image_shape), "vector_dim": env.vector_dim, "batch": cfg.train.batch_size,
             "seq": cfg.train.seq_len, "horizon": cfg.dreamer_sac.horizon, "decoder_proj": cfg.world_model.decoder_proj}
@@ -317,6 +320,8 @@ def alternate(specs, rounds, iters, fresh=False, pause=0.5):
 def base_sets(args):
     sets = [f"env.image_size={args.image_size}", f"train.batch_size={args.batch}", f"train.seq_len={args.seq}",
             f"dreamer_sac.horizon={args.horizon}"]
+    if args.precision != "both":
+        sets.append(f"train.precision={args.precision}")
     if args.channels is not None:  # 3: an RGB-sized image as in SheepRL's anchor (no simulator is made here)
         sets.append("env.image_source=" + {3: "rgb", 5: "topdown"}[args.channels])
     return sets + list(args.set or [])
@@ -336,6 +341,8 @@ def our_side(xs, info, label: str) -> dict:
 
 
 def compare(args):
+    if args.precision == "both":
+        return compare_precision(args)
     sets = base_sets(args)
     specs = [("ours", our_cmd(args, sets, args.variant or []), worker_env(args.threads))]
     baseline = bool(args.baseline_root or args.ab or args.ab_env)
@@ -370,6 +377,50 @@ def compare(args):
         print(f"[iteration] sheeprl  full {fmt(s['full'])}; world_model {fmt(s['world_model'])}; "
               f"actor+critic {fmt(s['actor_critic'])}")
         print("[iteration] ratios " + ", ".join(f"{k} {v:.2f}" for k, v in result["ratios"].items()))
+    return result
+
+
+# sizes of the precision benchmark: (preset, image size, B, T); H = 5 in both
+PRECISION_SIZES = {"cpu": ("cpu", 64, 16, 16), "paper": ("paper", 84, 16, 32)}
+PRECISION_PHASES = ("world_model", "imagination", "critic", "actor", "full")
+
+
+def compare_precision(args):
+    """float32 against bf16 mixed precision (train.precision), the two sides alternating (A B A B,
+    fresh processes with --fresh), at each of ``--sizes`` (default: the sizes of --preset/--image-size/
+    --batch/--seq). Speedup = float32 median / bf16 median, per phase."""
+    sizes = args.sizes or [None]
+    result = {"what": "float32 vs bf16 mixed precision (torch.autocast), time of one Dreamer-SAC iteration (s) "
+                      "and of its phases; speedup = fp32 median / bf16 median",
+              "threads": args.threads, "machine": machine(), "device": args.device,
+              "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "rounds": args.rounds, "iters": args.iters,
+              "warmup": args.warmup, "fresh_processes": bool(args.fresh), "sizes": {}}
+    for size in sizes:
+        a = argparse.Namespace(**vars(args))
+        if size is not None:
+            a.preset, a.image_size, a.batch, a.seq = PRECISION_SIZES[size]
+        name = size or f"{a.preset}_{a.image_size}"
+        sets = base_sets(a)
+        specs = [(p, our_cmd(a, sets + [f"train.precision={p}"], args.variant or []), worker_env(args.threads))
+                 for p in ("fp32", "bf16")]
+        print(f"[iteration] precision: {name} sizes (preset {a.preset}, {a.image_size}x{a.image_size}, "
+              f"B {a.batch} x T {a.seq}, H {a.horizon})", flush=True)
+        runs, loads, infos = alternate(specs, args.rounds, args.iters, fresh=args.fresh)
+        entry = {"preset": a.preset, "image_size": a.image_size, "batch": a.batch, "seq": a.seq, "horizon": a.horizon,
+                 "load_average_1min": loads, "sides": {}}
+        for p in ("fp32", "bf16"):
+            entry["sides"][p] = our_side(runs[p], infos[p], f"{name} {p}")
+            if infos[p].get("precision") != p:
+                raise SystemExit(f"side {p} ran in {infos[p].get('precision')}")
+        f32, b16 = entry["sides"]["fp32"], entry["sides"]["bf16"]
+        entry["speedup"] = {ph: f32[ph]["median"] / b16[ph]["median"] for ph in PRECISION_PHASES + ("actor_critic",)
+                            if ph in f32 and ph in b16}
+        entry["median_s"] = {p: {ph: entry["sides"][p][ph]["median"] for ph in PRECISION_PHASES if ph in entry["sides"][p]}
+                             for p in ("fp32", "bf16")}
+        print(f"[iteration] {name} speedup fp32/bf16: " + ", ".join(f"{k} {v:.2f}x" for k, v in entry["speedup"].items()))
+        result["sizes"][name] = entry
+        result[f"world_model_speedup_{name}"] = entry["speedup"]["world_model"]
+        result[f"iteration_speedup_{name}"] = entry["speedup"]["full"]
     return result
 
 
@@ -441,6 +492,12 @@ def main(argv=None):
     ap.add_argument("--horizons", type=int, nargs="+", default=[0, 1, 5, 10, 20])
     ap.add_argument("--batches", type=int, nargs="+", default=[4, 8, 16, 32])
     ap.add_argument("--set", action="append", help="extra override of our config (key=value)")
+    ap.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "auto", "both"),
+                    help="our train.precision (default fp32, the issue-8 comparisons); both = fp32 and bf16 "
+                         "alternating, with per-phase speedups (issue 15)")
+    ap.add_argument("--sizes", nargs="+", choices=sorted(PRECISION_SIZES),
+                    help="with --precision both: measure at these sizes (cpu = cpu preset, 64x64, B 16 x T 16; "
+                         "paper = paper preset, 84x84, B 16 x T 32)")
     ap.add_argument("--baseline-root", type=Path, help="also time the package found in this directory (e.g. a "
                     "`git archive` of an older commit), alternating with ours")
     ap.add_argument("--out", type=Path, help="write the JSON here")

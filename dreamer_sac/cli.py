@@ -3,19 +3,25 @@
     dreamer-sac env-check [--scenarios train|test|long] [--steps N] [--set env.key=value ...]
     dreamer-sac train --algo {dreamer-sac,dreamerv3,sac,ppo} --preset {paper,cpu,debug} [--set key=value ...]
                       [--seed N] [--out DIR] [--minutes M] [--resume DIR]
-    dreamer-sac eval RUN_OR_CHECKPOINT --scenarios {test,long} [--episodes 50]
+    dreamer-sac eval RUN_OR_CHECKPOINT --scenarios {train,test,long} [--episodes N] [--seeds 5000-5049]
+                     [--map CCC] [--traffic-density 0.3] [--set env.KEY=VALUE] [--set env.metadrive.KEY=VALUE]
+    dreamer-sac imagine RUN_OR_CHECKPOINT [--scenarios test] [--scenario 0] [--context 5] [--horizon 30]
     dreamer-sac experiment {compare,horizon,ablation,bias} --preset {cpu,paper,debug} --seeds N --out DIR
     dreamer-sac report DIR
     dreamer-sac config [--algo ...] [--preset ...] [--set ...]   (print the resolved config and every field's help)
 
-Every error in a flag or config value is reported once, naming it, before any work starts.
+Every error in a flag or config value is reported once, naming it, before any work starts. Every
+expected error (bad config or flag, missing/corrupt checkpoint, simulator failure) ends in one line
+on stderr and a non-zero exit, no traceback (``DREAMER_SAC_TRACEBACK=1`` shows it).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
-from typing import List, Optional
+from typing import List, Optional, Sequence
 
 
 class _Parser(argparse.ArgumentParser):
@@ -57,10 +63,28 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval", help="evaluate a run or checkpoint with the deterministic policy")
     p.add_argument("path", help="run directory or checkpoint directory")
-    p.add_argument("--scenarios", default="test", choices=["train", "test", "long"])
-    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--scenarios", default="test", choices=["train", "test", "long"],
+                   help="scenario set to start from (its map seeds and road; the flags below change them)")
+    p.add_argument("--episodes", type=int, default=None, help="episodes (default: one per scenario of the set)")
+    p.add_argument("--seeds", default=None, metavar="A-B", help="map seeds to drive, inclusive, e.g. 5000-5049")
+    p.add_argument("--map", default=None, metavar="BLOCKS", help="MetaDrive block sequence of the road, e.g. CCC or SCrX")
+    p.add_argument("--traffic-density", type=float, default=None, help="MetaDrive traffic density (task: 0.1)")
+    p.add_argument("--set", action="append", default=[], metavar="env.KEY=VALUE",
+                   help="override any env.* field, or a MetaDrive option with env.metadrive.KEY=VALUE (repeatable)")
+    p.add_argument("--name", default=None, help="names the output files eval_<name>.json/.md/.gif "
+                                                 "(default: the set, plus the overrides when there are any)")
     p.add_argument("--video", action="store_true", help="also write a GIF of the first episode")
     p.add_argument("--out", default=None, help="where to write eval JSON/markdown (default: the run directory)")
+    p.add_argument("--device", default=None)
+
+    p = sub.add_parser("imagine", help="GIF of real top-down frames above the world model's open-loop predictions")
+    p.add_argument("path", help="run directory or checkpoint directory (dreamer-sac or dreamerv3)")
+    p.add_argument("--scenarios", default="test", choices=["train", "test", "long"])
+    p.add_argument("--scenario", type=int, default=0, help="index of the scenario in the set (0-based)")
+    p.add_argument("--context", type=int, default=5, help="real observations the model filters before imagining")
+    p.add_argument("--horizon", type=int, default=30, help="open-loop steps imagined under the real actions")
+    p.add_argument("--fps", type=int, default=5)
+    p.add_argument("--out", default=None, help="GIF path (default RUN/imagine_<set>.gif, plus a .json beside it)")
     p.add_argument("--device", default=None)
 
     p = sub.add_parser("experiment", help="run one of the paper's experiment grids")
@@ -84,44 +108,106 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Optional[List[str]] = None) -> int:
+def _expected_errors() -> tuple:
+    """Exception classes that are a user's problem, reported in one line: the ones of modules that
+    are already imported (an exception of a module never imported cannot have been raised)."""
     from dreamer_sac.config import ConfigError
 
+    found = [ConfigError]
+    for module, name in (("dreamer_sac.training.checkpoint", "CheckpointError"),
+                         ("dreamer_sac.envs.driving", "EnvironmentError_"),
+                         ("dreamer_sac.envs.workers", "WorkerError"),
+                         ("dreamer_sac.training.loop", "TrainingStopped")):
+        cls = getattr(sys.modules.get(module), name, None)
+        if cls is not None:
+            found.append(cls)
+    return tuple(found)
+
+
+def _one_line(exc: BaseException) -> str:
+    lines = [line for line in str(exc).splitlines() if line.strip()]
+    return lines[0] if lines else type(exc).__name__
+
+
+def metadrive_sets(sets: Sequence[str], prefix: str = "env.") -> List[str]:
+    """Fold ``env.metadrive.KEY=VALUE`` items into one ``env.metadrive=<JSON>`` item, the values
+    checked against MetaDrive's own config keys and typed like MetaDrive's defaults. The generic
+    ``--set`` machinery cannot address keys inside a dict field; this is what reaches it."""
+    from dreamer_sac.config import ConfigError
+    from dreamer_sac.envs.config import check_metadrive_options
+
+    head = f"{prefix}metadrive."
+    rest, options = [], {}
+    for item in sets:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if key.startswith(head) and sep:
+            options[key[len(head):]] = value.strip()
+        elif key == f"{prefix}metadrive" and sep:
+            try:
+                options.update(json.loads(value))
+            except (json.JSONDecodeError, TypeError, ValueError):
+                raise ConfigError(f"--set {item}: expected a JSON object, or set one key with "
+                                  f"{head}KEY=VALUE") from None
+        else:
+            rest.append(item)
+    if options:
+        rest.append(f"{prefix}metadrive=" + json.dumps(check_metadrive_options(options)))
+    return rest
+
+
+def main(argv: Optional[List[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        if args.command == "env-check":
-            from dreamer_sac import envcheck
-
-            args.set = [s[4:] if s.startswith("env.") else s for s in args.set]
-            return envcheck.main(args)
-        if args.command == "train":
-            from dreamer_sac.training import run
-
-            return run.main(args)
-        if args.command == "eval":
-            from dreamer_sac.training import evaluation
-
-            return evaluation.main(args)
-        if args.command == "experiment":
-            from dreamer_sac.experiments import grid
-
-            return grid.main(args)
-        if args.command == "report":
-            from dreamer_sac.experiments import report
-
-            return report.main(args)
-        if args.command == "config":
-            from dreamer_sac.presets import print_config, resolve
-
-            print_config(resolve(args.algo, args.preset, args.set, seed=args.seed, device=args.device))
-            return 0
-    except ConfigError as exc:
-        print(f"dreamer-sac: config error: {exc}", file=sys.stderr)
-        return 2
+        return _dispatch(args)
     except KeyboardInterrupt:
         print("dreamer-sac: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        expected = _expected_errors()
+        if not isinstance(exc, expected) or os.environ.get("DREAMER_SAC_TRACEBACK"):
+            raise
+        from dreamer_sac.config import ConfigError
+
+        kind = "config error" if isinstance(exc, ConfigError) else "error"
+        print(f"dreamer-sac: {kind}: {_one_line(exc)}", file=sys.stderr)
+        return 2 if isinstance(exc, ConfigError) else 1
+
+
+def _dispatch(args) -> int:
+    if args.command in ("train", "config") and getattr(args, "set", None):
+        args.set = metadrive_sets(args.set)
+    if args.command == "env-check":
+        from dreamer_sac import envcheck
+
+        args.set = metadrive_sets([s[4:] if s.startswith("env.") else s for s in args.set], prefix="")
+        return envcheck.main(args)
+    if args.command == "train":
+        from dreamer_sac.training import run
+
+        return run.main(args)
+    if args.command == "eval":
+        from dreamer_sac.training import evaluation
+
+        return evaluation.main(args)
+    if args.command == "imagine":
+        from dreamer_sac.experiments import imagination
+
+        return imagination.main(args)
+    if args.command == "experiment":
+        from dreamer_sac.experiments import grid
+
+        return grid.main(args)
+    if args.command == "report":
+        from dreamer_sac.experiments import report
+
+        return report.main(args)
+    if args.command == "config":
+        from dreamer_sac.presets import print_config, resolve
+
+        print_config(resolve(args.algo, args.preset, args.set, seed=args.seed, device=args.device))
+        return 0
     return 1
 
 

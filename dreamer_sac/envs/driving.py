@@ -18,8 +18,11 @@ from typing import Any, Dict, Optional, Tuple
 import gymnasium as gym
 import numpy as np
 
-from dreamer_sac.envs.config import SCENARIO_SETS, EnvConfig
+from dreamer_sac.envs.config import SCENARIO_SETS, EnvConfig, ScenarioSet, as_scenario_set, check_metadrive_options
 from dreamer_sac.envs.rewards import RewardParts, efficiency_reward, lane_reward, terminal_reward
+from dreamer_sac.envs.runtime import quiet_simulator
+
+quiet_simulator()  # before MetaDrive / pygame are imported (lazily, below)
 
 SECONDS_PER_PHYSICS_STEP = 0.02
 
@@ -168,36 +171,42 @@ _METADRIVE_CLASS = None
 
 
 class MetaDriveCCEnv(gym.Env):
-    """Gymnasium environment of the paper's task on one scenario set (`train`, `test` or `long`).
+    """Gymnasium environment of the paper's task on one scenario set (`train`, `test`, `long`, or
+    any :class:`~dreamer_sac.envs.config.ScenarioSet`: a range of map seeds on a block sequence).
 
     ``reset(seed=s)`` seeds the environment's generator, which picks the scenario uniformly from
     the set; ``reset(options={"scenario": i})`` picks scenario ``i`` of the set (0-based) directly.
     Resets are deterministic: the same scenario and the same actions give identical observations.
+    ``config.metadrive`` holds further MetaDrive options, checked against MetaDrive's own keys.
     """
 
     metadata = {"render_modes": ["rgb_array"]}
 
-    def __init__(self, config: Optional[EnvConfig] = None, scenarios: str = "train", **overrides: Any):
+    def __init__(self, config: Optional[EnvConfig] = None, scenarios: "str | ScenarioSet" = "train", **overrides: Any):
         global _METADRIVE_CLASS
         cfg = config or EnvConfig()
         if overrides:
             cfg = EnvConfig(**{**asdict(cfg), **overrides})
         cfg.validate()
-        if scenarios not in SCENARIO_SETS:
-            raise ValueError(f"scenarios={scenarios!r}: allowed values are {sorted(SCENARIO_SETS)}")
+        scenario_set = as_scenario_set(scenarios)
         self.cfg = cfg
-        self.scenario_set = scenarios
-        self.start_seed, self.num_scenarios = SCENARIO_SETS[scenarios]
+        self.scenarios = scenario_set
+        self.scenario_set = scenario_set.name
+        self.start_seed, self.num_scenarios = scenario_set.start_seed, scenario_set.num_scenarios
         if cfg.image_source == "rgb" and not metadrive_assets_present():
             raise RGBAssetsMissingError(
                 "env.image_source='rgb' needs MetaDrive's 3D assets, which are not installed. Get them with "
                 "`python -m metadrive.pull_asset` (needs internet), and run on a machine with a GPU/OpenGL; "
                 "or use env.image_source='topdown', which works offline on CPU.")
+        extra = check_metadrive_options(cfg.metadrive)
         _disable_asset_download()
         if _METADRIVE_CLASS is None:
             _METADRIVE_CLASS = _build_metadrive_class()
+        vehicle_config = dict(lidar=dict(num_lasers=cfg.lidar_rays, distance=cfg.lidar_range, num_others=0))
+        if isinstance(extra.get("vehicle_config"), dict):  # merged, so the LiDAR stays the task's
+            vehicle_config = {**extra.pop("vehicle_config"), **vehicle_config}
         md_config = dict(
-            map=cfg.long_map if scenarios == "long" else cfg.map,
+            map=scenario_set.road(cfg),
             traffic_density=cfg.traffic_density,
             horizon=cfg.horizon,
             decision_repeat=cfg.decision_repeat,
@@ -206,8 +215,9 @@ class MetaDriveCCEnv(gym.Env):
             use_render=False,
             log_level=50,
             force_destroy=True,  # bit-identical repeated resets (metadrive.md, "Engine rules")
-            vehicle_config=dict(lidar=dict(num_lasers=cfg.lidar_rays, distance=cfg.lidar_range, num_others=0)),
+            vehicle_config=vehicle_config,
         )
+        md_config.update(extra)
         if cfg.image_source == "rgb":
             from metadrive.component.sensors.rgb_camera import RGBCamera
 
@@ -256,11 +266,15 @@ class MetaDriveCCEnv(gym.Env):
         info = {
             "r_eff": float(md_info["r_eff"]), "r_lane": float(md_info["r_lane"]), "r_term": float(md_info["r_term"]),
             "crash": bool(md_info["crash"]), "out_of_road": bool(md_info["out_of_road"]),
+            "crash_vehicle": bool(vehicle.crash_vehicle),  # which kind of crash (crash = any of them)
+            "crash_object": bool(vehicle.crash_object or vehicle.crash_building or vehicle.crash_human),
             "arrive_dest": bool(md_info["arrive_dest"]),
             "route_completion": float(md_info["route_completion"]),
             "distance": self._distance,  # metres driven since reset
             "speed_kmh": float(vehicle.speed_km_h),
             "scenario": self.scenario,
+            "map_seed": self.start_seed + self.scenario,
+            "terminated": terminated, "truncated": truncated,
         }
         return obs, float(reward), terminated, truncated, info
 
@@ -281,8 +295,8 @@ class MetaDriveCCEnv(gym.Env):
 
     def describe(self) -> Dict[str, Any]:
         return {"scenario_set": self.scenario_set, "seeds": [self.start_seed, self.start_seed + self.num_scenarios - 1],
-                "map": self._env.config["map"], **asdict(self.cfg)}
+                **asdict(self.cfg), "map": self._env.config["map"]}
 
 
-def make_env(config: Optional[EnvConfig] = None, scenarios: str = "train") -> MetaDriveCCEnv:
+def make_env(config: Optional[EnvConfig] = None, scenarios: "str | ScenarioSet" = "train") -> MetaDriveCCEnv:
     return MetaDriveCCEnv(config, scenarios=scenarios)

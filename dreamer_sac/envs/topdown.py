@@ -14,8 +14,13 @@ Channels (uint8, C x H x W): road/route, past ego positions, traffic at t, t-5 a
 from __future__ import annotations
 
 import numpy as np
-from metadrive.obs.top_down_obs_multi_channel import TopDownMultiChannel
-from metadrive.utils import import_pygame
+
+from dreamer_sac.envs.runtime import quiet_simulator
+
+quiet_simulator()  # before pygame is imported
+
+from metadrive.obs.top_down_obs_multi_channel import TopDownMultiChannel  # noqa: E402
+from metadrive.utils import import_pygame  # noqa: E402
 
 pygame, _ = import_pygame()
 

@@ -23,6 +23,9 @@ class WorkerError(RuntimeError):
 
 def _worker_main(conn, factory: Callable[[], Any]) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from dreamer_sac.envs.runtime import quiet_simulator
+
+    quiet_simulator()  # no ALSA / SDL lines from the simulator's pygame.init (envs/runtime.py)
     try:
         env = factory()
     except BaseException as exc:  # report construction errors instead of dying silently
@@ -250,7 +253,7 @@ class EnvPool:
 class EnvFactory:
     """Picklable factory for :class:`~dreamer_sac.envs.driving.MetaDriveCCEnv` (spawn needs pickling)."""
 
-    def __init__(self, config, scenarios: str = "train"):
+    def __init__(self, config, scenarios="train"):  # a set name or an envs.config.ScenarioSet
         self.config = config
         self.scenarios = scenarios
 

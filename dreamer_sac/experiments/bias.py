@@ -28,6 +28,7 @@ import torch
 
 from dreamer_sac.config import ConfigError, parse_set_args
 from dreamer_sac.experiments import paper_numbers
+from dreamer_sac.experiments.imagination import rollout
 from dreamer_sac.utils.atomic import atomic_write_json
 
 BIAS_FILE = "bias.json"
@@ -103,13 +104,9 @@ def analyze_model_bias(agent_or_world_model, replay, num_trajectories: int = pap
         for batch in _windows(replay, length, num_trajectories, seed, batch_size, device):
             post, _prior = wm.observe(batch.image, batch.vector, batch.action, batch.is_first, sample=sample)
             action = batch.action.to(device, torch.float32)
-            state = post[:, s]
-            preds = [state]
-            for k in range(1, horizon + 1):  # the state of row s+k from the state of row s+k-1 and a_{s+k-1}
-                state = wm.imagine_step(state, action[:, s + k - 1], sample=sample)
-                preds.append(state)
+            # the state of row s+k from the state of row s+k-1 and a_{s+k-1}, open loop: (N, H+1)
+            pred = rollout(wm, post[:, s], action[:, s: s + horizon], sample=sample)
             real = post[:, s: s + horizon + 1]
-            pred = type(post).stack(preds, dim=1)  # (N, H+1)
             feat_real, feat_pred = wm.feature(real), wm.feature(pred)
             cos_h.append(_cosine(real.deter, pred.deter))
             cos_f.append(_cosine(feat_real, feat_pred))

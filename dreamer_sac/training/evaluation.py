@@ -7,13 +7,18 @@ time; average and maximum travel distance are over episodes.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import re
 import time
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from dreamer_sac.config import ConfigError, parse_set_args, set_path
+from dreamer_sac.envs.config import EnvConfig, ScenarioSet, check_block_sequence, check_metadrive_options, parse_seed_range
 from dreamer_sac.utils.atomic import atomic_write_json, atomic_write_text, json_safe
 
 SECONDS_PER_DECISION = 0.4  # decision_repeat 20 x 0.02 s (metadrive.md)
@@ -51,6 +56,31 @@ class EpisodeStats:
             "scenario": float(info.get("scenario", -1) if info.get("scenario") is not None else -1),
         }
 
+    def end_state(self) -> Dict[str, object]:
+        """How the episode ended (from its last step's info): ``end`` is one of END_STATES, plus the
+        last speed and the map seed. Not numeric, so kept out of :meth:`summary` (which is logged)."""
+        info = self.info
+        return {"end": end_state(info), "last_speed_kmh": float(info.get("speed_kmh", float("nan"))),
+                "map_seed": int(info["map_seed"]) if info.get("map_seed") is not None else None}
+
+
+# How an episode ended, in this order of precedence when several flags are set at once.
+END_STATES = ("arrival", "crash_vehicle", "crash_object", "out_of_road", "time_out", "other")
+
+
+def end_state(info: Dict) -> str:
+    """``arrival`` / ``crash_vehicle`` (with traffic) / ``crash_object`` (any other collision) /
+    ``out_of_road`` / ``time_out`` (the horizon) / ``other``, from the final step's info."""
+    if info.get("arrive_dest"):
+        return "arrival"
+    if info.get("crash"):
+        return "crash_vehicle" if info.get("crash_vehicle", True) else "crash_object"
+    if info.get("out_of_road"):
+        return "out_of_road"
+    if info.get("truncated", True):
+        return "time_out"
+    return "other"
+
 
 def summarize_episodes(episodes: Sequence[Dict[str, float]], seconds_per_step: float = SECONDS_PER_DECISION) -> Dict[str, float]:
     """Aggregate episode summaries into the paper's metrics (return, success, Table 2)."""
@@ -79,7 +109,16 @@ def summarize_episodes(episodes: Sequence[Dict[str, float]], seconds_per_step: f
         "total_distance_km": float(total_km),
         "length_mean": float(length.mean()),
         "route_completion_mean": float(np.mean([e["route_completion"] for e in episodes])),
+        **end_state_rates(episodes),
     }
+
+
+def end_state_rates(episodes: Sequence[Dict]) -> Dict[str, float]:
+    """``end_<state>``: the fraction of episodes that ended so (only for episodes carrying ``end``)."""
+    ends = [e["end"] for e in episodes if isinstance(e.get("end"), str)]
+    if not ends:
+        return {}
+    return {f"end_{k}": ends.count(k) / len(ends) for k in END_STATES}
 
 
 def topdown_to_rgb(image: np.ndarray) -> np.ndarray:
@@ -127,7 +166,7 @@ def evaluate_policy(agent, env, episodes: int, num_scenarios: int, scenario_offs
             prev, first = action.astype(np.float32), False
             if terminated or truncated:
                 break
-        results.append(stats.summary())
+        results.append({**stats.summary(), **stats.end_state()})
         if frames is not None:
             write_video(frames, video_path)
     return results
@@ -145,37 +184,152 @@ def markdown_table(summary: Dict[str, float], title: str) -> str:
         ("Max distance (m)", f"{summary['max_distance_m']:.1f}"),
         ("Route completion", f"{100 * summary['route_completion_mean']:.0f}%"),
     ]
+    if "end_time_out" in summary:
+        n = summary["episodes"]
+        rows.append(("End states", ", ".join(f"{k.replace('_', ' ')} {round(summary[f'end_{k}'] * n):.0f}"
+                                             for k in END_STATES if summary.get(f"end_{k}", 0) > 0)))
     lines = [f"### {title}", "", "| Metric | Value |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows]
     return "\n".join(lines) + "\n"
 
 
-def main(args) -> int:
-    """``dreamer-sac eval RUN_OR_CHECKPOINT --scenarios {test,long} [--episodes 50]``."""
-    from dreamer_sac.envs.config import SCENARIO_SETS
+# ----------------------------------------------------------------------------- what is evaluated
+@dataclass
+class EvalTask:
+    """The evaluated task: a scenario set (map seeds + block sequence) and the env config, with
+    the overrides that produced it. ``label`` names the output files (``eval_<label>.json``)."""
+
+    scenarios: ScenarioSet
+    env: EnvConfig
+    label: str
+    overrides: List[str] = field(default_factory=list)
+
+    def describe(self) -> Dict[str, Any]:
+        first, last = self.scenarios.seeds
+        return {"label": self.label, "scenario_set": self.scenarios.name, "map": self.scenarios.road(self.env),
+                "seeds": [first, last], "num_scenarios": self.scenarios.num_scenarios,
+                "traffic_density": self.env.traffic_density, "horizon": self.env.horizon,
+                "metadrive": dict(self.env.metadrive), "overrides": list(self.overrides), "env": asdict(self.env)}
+
+    def markdown(self) -> str:
+        d = self.describe()
+        extra = f", MetaDrive options `{json.dumps(d['metadrive'])}`" if d["metadrive"] else ""
+        given = f"; overrides: `{' '.join(self.overrides)}`" if self.overrides else ""
+        return (f"Task: `{d['scenario_set']}` set, road `{d['map']}`, map seeds {d['seeds'][0]}-{d['seeds'][1]} "
+                f"({d['num_scenarios']} scenarios), traffic density {d['traffic_density']}, horizon {d['horizon']}"
+                f"{extra}{given}.\n")
+
+
+_OBSERVATION_FIELDS = ("image_source", "image_size", "lidar_rays")
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._=-]+", "_", text).strip("_")
+
+
+def make_eval_task(env: EnvConfig, scenarios: str = "test", seeds: Optional[str] = None, map: Optional[str] = None,
+                   traffic_density: Optional[float] = None, sets: Sequence[str] = (), name: Optional[str] = None) -> EvalTask:
+    """Resolve and check what to evaluate, starting from a run's env config. Every bad value is a
+    ConfigError here, before any simulator starts: an unknown set, a bad seed range, an unknown
+    block letter, a non-``env.*`` key, an unknown MetaDrive option, or a change of the observation
+    the agent was trained on."""
+    base = ScenarioSet.named(scenarios)
+    cfg = EnvConfig(**{**asdict(env), "metadrive": dict(env.metadrive)})
+    given: List[str] = []  # the flags, as recorded
+    parts: List[str] = [scenarios]  # the default label
+    metadrive: Dict[str, Any] = {}
+    for key, value in parse_set_args(sets).items():
+        if not key.startswith("env."):
+            raise ConfigError(f"--set {key}={value}: eval changes only the task; use an env.* key "
+                              f"(e.g. env.traffic_density=0.3 or env.metadrive.accident_prob=0.5)")
+        if key.startswith("env.metadrive."):
+            metadrive[key[len("env.metadrive."):]] = value
+        else:
+            set_path(cfg, key[len("env."):], value)
+        given.append(f"--set {key}={value}")
+        parts.append(f"{key.rsplit('.', 1)[-1]}={value}")
+    if seeds is not None:
+        start, count = parse_seed_range(seeds)
+        given.append(f"--seeds {seeds}")
+        parts.insert(1, f"seeds{start}-{start + count - 1}")
+    road = None
+    if map is not None:
+        check_block_sequence(map, "--map")
+        road = map
+        given.append(f"--map {map}")
+        parts.append(f"map{map}")
+    if traffic_density is not None:
+        set_path(cfg, "traffic_density", traffic_density)
+        given.append(f"--traffic-density {traffic_density}")
+        parts.append(f"traffic{traffic_density:g}")
+    if seeds is not None:
+        task_set = ScenarioSet(base.name, start, count, road)
+    else:
+        task_set = ScenarioSet(base.name, base.start_seed, base.num_scenarios, road)
+    try:
+        cfg.validate()
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(str(exc)) from None
+    if metadrive:
+        cfg.metadrive = {**cfg.metadrive, **metadrive}
+    cfg.metadrive = check_metadrive_options(cfg.metadrive) if cfg.metadrive else {}
+    for f in _OBSERVATION_FIELDS:
+        if getattr(cfg, f) != getattr(env, f):
+            raise ConfigError(f"env.{f}={getattr(cfg, f)!r}: the agent was trained on env.{f}={getattr(env, f)!r}; "
+                              f"an evaluation cannot change the observation")
+    label = name or _slug("-".join(parts))
+    if len(label) > 80:
+        label = label[:60] + "-" + hashlib.sha1(label.encode()).hexdigest()[:8]
+    if not re.fullmatch(r"[A-Za-z0-9._=-]+", label):
+        raise ConfigError(f"--name {label!r}: use letters, digits and . _ = - only (it names eval_<name>.json)")
+    return EvalTask(task_set, cfg, label, given)
+
+
+def evaluate(agent, task: EvalTask, episodes: Optional[int] = None, video_path: Optional[Path] = None,
+             timeout: float = 120.0, worker_name: str = "eval") -> Dict[str, Any]:
+    """Evaluate ``agent`` (deterministic policy) on ``task`` in a simulator worker process.
+    ``episodes`` defaults to one per scenario. Returns {"task", "summary", "episodes", "seconds"}."""
     from dreamer_sac.envs.workers import EnvFactory, EnvWorker
+
+    n = task.scenarios.num_scenarios if episodes is None else int(episodes)
+    if n < 1:
+        raise ConfigError(f"--episodes {n}: must be at least 1")
+    t0 = time.perf_counter()
+    worker = EnvWorker(EnvFactory(task.env, task.scenarios), timeout=timeout, name=worker_name)
+    try:
+        eps = evaluate_policy(agent, worker, n, task.scenarios.num_scenarios, video_path=video_path)
+    finally:
+        worker.close()
+    return {"task": task.describe(), "summary": summarize_episodes(eps), "episodes": eps,
+            "seconds": time.perf_counter() - t0}
+
+
+def main(args) -> int:
+    """``dreamer-sac eval RUN_OR_CHECKPOINT --scenarios {train,test,long} [--seeds A-B] [--map CC]
+    [--traffic-density D] [--set env.KEY=VALUE ...] [--episodes N] [--video] [--name NAME]``."""
     from dreamer_sac.training.run import load_agent
 
     import torch
 
     cfg, agent, step, run_dir = load_agent(args.path, device=args.device)
+    task = make_eval_task(cfg.env, args.scenarios, seeds=args.seeds, map=args.map,
+                          traffic_density=args.traffic_density, sets=args.set, name=args.name)
     # the simulator runs in its own worker: torch threads must leave it a core (2 threads fighting
     # the simulator on 2 cores made acting several times slower)
     torch.set_num_threads(cfg.train.resolved_threads)
     out_dir = Path(args.out) if args.out else run_dir
-    worker = EnvWorker(EnvFactory(cfg.env, args.scenarios), timeout=cfg.train.env_timeout, name=f"eval-{args.scenarios}")
-    t0 = time.perf_counter()
-    try:
-        video = out_dir / f"eval_{args.scenarios}.gif" if args.video else None
-        episodes = evaluate_policy(agent, worker, args.episodes, SCENARIO_SETS[args.scenarios][1], video_path=video)
-    finally:
-        worker.close()
-    summary = summarize_episodes(episodes)
+    video = out_dir / f"eval_{task.label}.gif" if args.video else None
+    res = evaluate(agent, task, args.episodes, video_path=video, timeout=cfg.train.env_timeout,
+                   worker_name=f"eval-{task.label}")
+    summary = res["summary"]
     result = {"path": str(args.path), "algo": cfg.algo, "preset": cfg.preset, "seed": cfg.seed, "step": step,
-              "scenarios": args.scenarios, "seconds": time.perf_counter() - t0, "summary": summary,
-              "episodes": episodes}
-    atomic_write_json(out_dir / f"eval_{args.scenarios}.json", json_safe(result))
-    md = markdown_table(summary, f"{cfg.algo} ({cfg.preset}, seed {cfg.seed}, step {step}) on `{args.scenarios}`")
-    atomic_write_text(out_dir / f"eval_{args.scenarios}.md", md)
+              "scenarios": task.label, "task": res["task"], "seconds": res["seconds"], "summary": summary,
+              "episodes": res["episodes"]}
+    atomic_write_json(out_dir / f"eval_{task.label}.json", json_safe(result))
+    md = markdown_table(summary, f"{cfg.algo} ({cfg.preset}, seed {cfg.seed}, step {step}) on `{task.label}`")
+    md += "\n" + task.markdown()
+    atomic_write_text(out_dir / f"eval_{task.label}.md", md)
     print(md)
-    print(f"wrote {out_dir / f'eval_{args.scenarios}.json'}")
+    print(f"wrote {out_dir / f'eval_{task.label}.json'}")
     return 0

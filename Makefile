@@ -23,11 +23,13 @@ test: install
 test-fast: install
 	$(PY) -m pytest -q -m "not slow"
 
-## make demo: train the cpu preset briefly, evaluate on the test scenarios, write a report
+## make demo: train the cpu preset briefly, evaluate on the test scenarios (driving GIF), render the world
+## model's open-loop imagination (imagine_test.gif), write a report showing both
 demo: install
 	$(CLI) train --algo dreamer-sac --preset cpu --minutes $(DEMO_MINUTES) --out $(DEMO_OUT)/dreamer-sac --overwrite \
 		--set train.final_eval_episodes=10
 	$(CLI) eval $(DEMO_OUT)/dreamer-sac --scenarios test --episodes 10 --video
+	$(CLI) imagine $(DEMO_OUT)/dreamer-sac --scenarios test --scenario 0 --context 5 --horizon 30
 	$(CLI) report $(DEMO_OUT)
 	@echo "Report: $(DEMO_OUT)/report.md"
 

@@ -199,7 +199,7 @@ def imagination_frames(result: Mapping[str, Any], title: str = "") -> List[np.nd
     model = np.concatenate([imag.context_image[:-1], imag.image], axis=0)  # rows 0..c-1+h
     steps = np.arange(h)
     frames = []
-    fig = plt.figure(figsize=(3.2, 5.4), dpi=80)
+    fig = plt.figure(figsize=(3.2, 5.4), dpi=100)
     for row in range(c + h):
         fig.clf()
         grid = fig.add_gridspec(3, 1, height_ratios=[1, 1, 0.9], hspace=0.35)

@@ -23,6 +23,7 @@ from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 import numpy as np
 
 from dreamer_sac.experiments import paper_numbers as paper
+from dreamer_sac.training.evaluation import END_STATES
 from dreamer_sac.experiments.stats import bootstrap_ci, common_grid, finite_or_nan, fmt_ci, smooth
 from dreamer_sac.utils.atomic import TMP_MARK, atomic_write_text
 
@@ -47,6 +48,7 @@ class RunLog:
     summary: Optional[Dict[str, Any]]
     evals: Dict[str, Dict[str, Any]]
     gifs: List[Path]
+    imaginations: List[Path] = field(default_factory=list)  # imagine_*.gif (dreamer-sac imagine)
     group: str = ""
     experiment: Optional[str] = None  # the grid it belongs to, if any
     status: Optional[str] = None  # from grid.json
@@ -150,7 +152,8 @@ def load_run(path: Path, root: Path) -> Optional[RunLog]:
         if data is not None and isinstance(data.get("summary"), dict):
             evals[str(data.get("scenarios") or p.stem[len("eval_"):])] = data
     return RunLog(path=path, rel=_rel(path, root), config=config, metrics=metrics,
-                  summary=_read_json(path / "train_summary.json"), evals=evals, gifs=sorted(path.glob("eval_*.gif")))
+                  summary=_read_json(path / "train_summary.json"), evals=evals, gifs=sorted(path.glob("eval_*.gif")),
+                  imaginations=sorted(path.glob("imagine_*.gif")))
 
 
 @dataclass
@@ -566,7 +569,20 @@ class Report:
                 rows.append([group, len(gruns), episodes] + [fmt_ci(*_ci_of(_eval_values(gruns, scenarios, k)), d)
                                                              for k, _title, d in EVAL_COLUMNS])
             self.add(f"### `{scenarios}` scenarios (deterministic policy)")
+            task = next((r.evals[scenarios].get("task") for r in runs if r.evals[scenarios].get("task")), None)
+            if task:
+                self.add(f"Road `{task.get('map')}`, map seeds {task['seeds'][0]}-{task['seeds'][1]}, traffic density "
+                         f"{task.get('traffic_density')}, horizon {task.get('horizon')}"
+                         + (f", MetaDrive options `{json.dumps(task['metadrive'])}`" if task.get("metadrive") else "")
+                         + (f" (overrides: `{' '.join(task['overrides'])}`)" if task.get("overrides") else "") + ".")
             self.add(_table(["Group", "Seeds", "Episodes"] + [t for _k, t, _d in EVAL_COLUMNS], rows))
+            ends = [(group, gruns) for group, gruns in grouped(runs, self._order()).items()
+                    if any("end_time_out" in r.evals[scenarios]["summary"] for r in gruns)]
+            if ends:
+                self.add("How the episodes ended (share of episodes, mean over seeds):")
+                self.add(_table(["Group"] + [k.replace("_", " ") for k in END_STATES],
+                                [[group] + [f"{100 * np.nanmean(_eval_values(gruns, scenarios, f'end_{k}')):.0f}%"
+                                            for k in END_STATES] for group, gruns in ends]))
 
     def table2(self) -> None:
         self.add("## Table 2: generalization on the long road (`long` scenarios)")
@@ -661,15 +677,32 @@ class Report:
                      "compared with cos(feature).")
 
     def gifs(self) -> None:
-        self.add("## Driving videos")
-        gifs = [(r, g) for r in self.logs.runs for g in r.gifs]
-        if not gifs:
-            self.skip("videos", "no eval_*.gif (made by `dreamer-sac eval RUN --video`)")
+        self.add("## Driving videos and world-model imagination")
+        runs = [r for r in self.logs.runs if r.gifs or r.imaginations]
+        if not runs:
+            self.skip("videos", "no eval_*.gif or imagine_*.gif (made by `dreamer-sac eval RUN --video` and "
+                                "`dreamer-sac imagine RUN`)")
             return
-        for r, g in gifs:
-            rel = g.relative_to(self.root).as_posix()
-            self.add(f"{r.group} seed {r.seed} on the `{g.stem[len('eval_'):]}` scenarios (first evaluation episode): "
-                     f"[{rel}]({rel})\n\n![{r.group} seed {r.seed} driving]({rel})")
+        for r in runs:
+            cells, heads = [], []
+            for g in r.gifs:
+                rel = g.relative_to(self.root).as_posix()
+                heads.append(f"driving, `{g.stem[len('eval_'):]}` scenarios (first episode)")
+                cells.append(f"![{r.group} seed {r.seed} driving]({rel})<br>[{rel}]({rel})")
+            for g in r.imaginations:
+                rel = g.relative_to(self.root).as_posix()
+                meta = _read_json(g.with_suffix(".json")) or {}
+                what = (f"context {meta.get('context')}, {meta.get('horizon')} open-loop steps, "
+                        f"|r_pred - r_real| {meta.get('reward_mae', float('nan')):.3f}/step") if meta else "open loop"
+                heads.append(f"imagination, `{g.stem[len('imagine_'):]}` ({what})")
+                cells.append(f"![{r.group} seed {r.seed} imagination]({rel})<br>[{rel}]({rel})")
+            self.add(f"{r.group} seed {r.seed}:")
+            self.add(_table(heads, [cells]))
+        if any(r.imaginations for r in runs):
+            self.add("Imagination: real top-down frames (top) above the world model's (bottom) from the same start; "
+                     "the first frames are the filtered context (posterior reconstructions), then the model "
+                     "rolls forward open loop under the real actions without seeing another observation. "
+                     "Beneath: real vs predicted reward per open-loop step.")
 
     def _order(self) -> List[str]:
         order: List[str] = []

@@ -73,11 +73,11 @@ def test_encoder_trained_by_critic_not_by_actor(monkeypatch):
         seen["actor_feat_grad"] = actor_feat.requires_grad
         return orig_update(critic_feat, critic_action, critic_target, actor_feat, timer=timer)
 
-    def spy_actor(actor_feat):
+    def spy_actor(actor_feat, weight=None):
         # the critic step has already moved the encoder; the actor step must not touch it
         seen["enc_after_critic"] = [p.detach().clone() for p in agent.encoder.parameters()]
         seen["enc_grad_after_critic"] = [None if p.grad is None else p.grad.clone() for p in agent.encoder.parameters()]
-        out = orig_actor(actor_feat)
+        out = orig_actor(actor_feat, weight)
         seen["enc_after_actor"] = [p.detach().clone() for p in agent.encoder.parameters()]
         seen["enc_grad_after_actor"] = [None if p.grad is None else p.grad.clone() for p in agent.encoder.parameters()]
         return out
@@ -190,3 +190,48 @@ def test_checkpoint_roundtrip_restores_modules_and_optimisers(tmp_path):
         assert torch.equal(a, b), k
     assert other.sac.critic_opt.state_dict()["param_groups"][1]["lr"] == agent.cfg.encoder_lr
     assert math.isfinite(other.update(replay)["sac/critic_loss"])
+
+
+def test_target_encoder_is_a_polyak_average_and_encodes_the_next_observation(monkeypatch):
+    """Issue 12, cause 5: s' comes from a Polyak target encoder (SAC-AE / DrQ), not the online one."""
+    agent = make_agent()
+    replay = filled_replay(episodes=6, length=3, terminate=False)
+    enc0 = [p.detach().clone() for p in agent.encoder.parameters()]
+    assert all(torch.equal(a, b) for a, b in zip(enc0, agent.target_encoder.parameters()))
+    assert all(not p.requires_grad for p in agent.target_encoder.parameters())
+    agent.update(replay)
+    tau = agent.cfg.encoder_tau
+    for p0, p1, pt in zip(enc0, agent.encoder.parameters(), agent.target_encoder.parameters()):
+        torch.testing.assert_close(pt, p0 + tau * (p1.detach() - p0))
+    # the Eq. 18 target reads s' from the target encoder: perturb it so the two encoders differ
+    with torch.no_grad():
+        for p in agent.target_encoder.parameters():
+            p.add_(0.1)
+    seen = {}
+    orig = agent.sac.td_target
+
+    def td_target(reward, cont, next_feat):
+        seen["next_feat"] = next_feat.detach().clone()
+        return orig(reward, cont, next_feat)
+
+    monkeypatch.setattr(agent.sac, "td_target", td_target)
+    got = _capture(monkeypatch, agent, replay)
+    frozen = [p.detach().clone() for p in agent.target_encoder.parameters()]
+    ref = make_agent()
+    with torch.no_grad():
+        for p, s in zip(ref.encoder.parameters(), frozen):
+            p.copy_(s)
+    agent.update(replay)
+    b = got["batch"]
+    with torch.no_grad():
+        expect = ref.encoder(b.image[:, 1], b.vector[:, 1])  # an encoder holding the target weights
+        online = agent.encoder(b.image[:, 1], b.vector[:, 1])
+    torch.testing.assert_close(seen["next_feat"], expect)
+    assert not torch.allclose(seen["next_feat"], online)
+
+
+def test_online_encoder_target_is_the_opt_out():
+    agent = make_agent(target_encoder=False)
+    assert agent.target_encoder is None
+    assert not any(k.startswith("target_encoder") for k in agent.state_dict())
+    agent.update(filled_replay(episodes=6, length=3, terminate=False))

@@ -47,12 +47,19 @@ class ModelFreeSACConfig:
 
     batch_size: int = field(default=256, metadata={"help": "Transitions per update (Stable-Baselines3 SAC default 256)."})
     encoder_lr: float = field(default=3e-4, metadata={"help": "Adam lr of the encoder, trained by the critic loss (SAC-AE practice)."})
+    target_encoder: bool = field(
+        default=True, metadata={"help": "Encode s' for the target with a Polyak-averaged copy of the encoder (SAC-AE, Yarats "
+                                        "et al. 2019; DrQ), as the target critics are; False = the online encoder (this "
+                                        "baseline before issue 12; checkpoints of such runs need False to load)."})
+    encoder_tau: float = field(default=0.05, metadata={"help": "Polyak rate of the target encoder per update (SAC-AE: 0.05)."})
 
     def validate(self) -> None:
         from dreamer_sac.config import ConfigError
 
         if self.batch_size < 1:
             raise ConfigError(f"sac_baseline.batch_size={self.batch_size}: must be >= 1")
+        if not 0.0 < self.encoder_tau <= 1.0:
+            raise ConfigError(f"sac_baseline.encoder_tau={self.encoder_tau}: must be in (0, 1]")
 
 
 @dataclass

@@ -2,14 +2,17 @@
 :mod:`dreamer_sac.agents.sac` on the output of the shared observation encoder instead of RSSM latents.
 
 The encoder (:class:`~dreamer_sac.agents.encoder.ObservationEncoder`, the world model's CNN + MLP
-encoder) is trained by the critic loss only, the actor sees detached embeddings (SAC-AE / DrQ
-practice, Yarats et al. 2019/2021). One iteration (:meth:`ModelFreeSACAgent.update`)::
+encoder) is trained by the critic loss only, the actor sees detached embeddings, and the target
+at s' is computed with a Polyak-averaged *target encoder* feeding the target critics (SAC-AE /
+DrQ practice, Yarats et al. 2019/2021: ``enc_bar <- (1 - tau_enc) enc_bar + tau_enc enc`` after
+every update, tau_enc = 0.05). One iteration (:meth:`ModelFreeSACAgent.update`)::
 
     batch    = replay.sample_transitions(B)        T = 2 rows: row 0 = (o_t, a_t, r_t, term_t), row 1 = o_{t+1}
     s        = enc(o_t)                            with gradient (critic -> encoder)
-    s'       = enc(o_{t+1})                        no gradient
+    s'       = enc_bar(o_{t+1})                    no gradient (online enc when sac_baseline.target_encoder=False)
     y        = r_t + gamma (1 - term_t) V(s')      Eq. 18, V = min_i Qbar_i(s', a') - alpha log pi(a'|s'), a' ~ pi
     SAC.update(critic_feat=s, critic_action=a_t, critic_target=y, actor_feat=sg(s))
+    enc_bar  <- lerp(enc_bar, enc, tau_enc)
 
 A truncated transition keeps ``term_t = 0`` and bootstraps from ``o_{t+1}`` (the env's final
 observation, stored on the final row; layout in :mod:`dreamer_sac.data`).
@@ -17,6 +20,7 @@ observation, stored on the final row; layout in :mod:`dreamer_sac.data`).
 
 from __future__ import annotations
 
+import copy
 from typing import Dict, Mapping
 
 import numpy as np
@@ -47,6 +51,8 @@ class ModelFreeSACAgent(Agent):
         self.action_dim = int(action_dim)
         self.encoder = ObservationEncoder(wm_cfg, tuple(image_shape), vector_dim)
         self.embed_dim = self.encoder.embed_dim
+        # None (not a submodule) when disabled, so such runs' checkpoints keep their old key set
+        self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False) if cfg.target_encoder else None
         self.sac = SAC(sac_cfg, self.embed_dim, self.action_dim, extra_critic_params=self.encoder.parameters())
         # The SAC learner steps extra_critic_params with its critic optimiser at critic_lr; give the
         # encoder its own param group at sac_baseline.encoder_lr (same Adam, same eps, same clipping).
@@ -78,7 +84,8 @@ class ModelFreeSACAgent(Agent):
         with timer("encoder"):
             s = self.encoder(batch.image[:, 0], batch.vector[:, 0])
             with torch.no_grad():
-                s_next = self.encoder(batch.image[:, 1], batch.vector[:, 1])
+                next_encoder = self.target_encoder if self.target_encoder is not None else self.encoder
+                s_next = next_encoder(batch.image[:, 1], batch.vector[:, 1])
         with timer("targets"), torch.no_grad():
             y = self.sac.td_target(batch.reward[:, 0].to(dev), batch.cont[:, 0].to(dev), s_next)
         return s, batch.action[:, 0].to(dev, torch.float32), y
@@ -90,9 +97,20 @@ class ModelFreeSACAgent(Agent):
             batch = replay.sample_transitions(self.cfg.batch_size, self.device)
         s, a, y = self.critic_rows(batch, timer)
         metrics = self.sac.update(critic_feat=s, critic_action=a, critic_target=y, actor_feat=s.detach(), timer=timer)
+        self.polyak_target_encoder()
         out = {f"sac/{k}": v for k, v in metrics.items()}
         out.update({f"time/{k[5:]}": v for k, v in timer.pop().items()})
         return out
+
+    @torch.no_grad()
+    def polyak_target_encoder(self) -> None:
+        """``enc_bar <- enc_bar + tau_enc (enc - enc_bar)`` for every tensor (buffers copied)."""
+        if self.target_encoder is None:
+            return
+        torch._foreach_lerp_(list(self.target_encoder.parameters()), list(self.encoder.parameters()),
+                             self.cfg.encoder_tau)
+        for bt, bs in zip(self.target_encoder.buffers(), self.encoder.buffers()):
+            bt.copy_(bs)
 
     def optimizers(self) -> Dict[str, torch.optim.Optimizer]:
         return {"actor": self.sac.actor_opt, "critic": self.sac.critic_opt, "alpha": self.sac.alpha_opt}

@@ -168,6 +168,10 @@ def check_metadrive_options(options: Mapping[str, Any], defaults: Optional[Mappi
 class EnvConfig:
     """The driving task. Defaults are the paper's Sec. 4.1 values."""
 
+    kind: str = field(default="metadrive", metadata={
+        "help": "Which environment: the paper's MetaDrive task, or 'fake', a simulator-free straight-road task with the "
+                "same observation/reward/termination contract for tests and learning regression checks (envs/fake.py).",
+        "choices": ["metadrive", "fake"]})
     map: str = field(default="CC", metadata={"help": "MetaDrive block sequence of the train/test road (BIG_BLOCK_SEQUENCE)."})
     long_map: str = field(
         default="CCCCCCCC",
@@ -200,6 +204,8 @@ class EnvConfig:
     def validate(self) -> None:
         from dreamer_sac.config import ConfigError
 
+        if self.kind not in ("metadrive", "fake"):
+            raise ConfigError(f"env.kind={self.kind!r}: allowed values are 'metadrive', 'fake'")
         if self.image_source not in ("topdown", "rgb"):
             raise ConfigError(f"env.image_source={self.image_source!r}: allowed values are 'topdown', 'rgb'")
         for name in ("horizon", "decision_repeat", "image_size", "lidar_rays"):

@@ -258,6 +258,10 @@ class EnvFactory:
         self.scenarios = scenarios
 
     def __call__(self):
+        if getattr(self.config, "kind", "metadrive") == "fake":
+            from dreamer_sac.envs.fake import FakeDrivingEnv
+
+            return FakeDrivingEnv(self.config, scenarios=self.scenarios)
         from dreamer_sac.envs.driving import MetaDriveCCEnv
 
         return MetaDriveCCEnv(self.config, scenarios=self.scenarios)

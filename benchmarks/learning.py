@@ -144,7 +144,7 @@ def _find_counters(state: dict) -> dict:
 
 def _machine() -> str:
     sys.path.insert(0, str(ROOT))
-    from dreamer_sac.presets import machine_description
+    from dreamer_sac.utils.machine import machine_description
 
     return machine_description()
 

@@ -184,13 +184,13 @@ def _dispatch(args) -> int:
         args.set = metadrive_sets([s[4:] if s.startswith("env.") else s for s in args.set], prefix="")
         return envcheck.main(args)
     if args.command == "train":
-        from dreamer_sac.training import run
+        from dreamer_sac.commands import train
 
-        return run.main(args)
+        return train.main(args)
     if args.command == "eval":
-        from dreamer_sac.training import evaluation
+        from dreamer_sac.commands import evaluate
 
-        return evaluation.main(args)
+        return evaluate.main(args)
     if args.command == "imagine":
         from dreamer_sac.experiments import imagination
 

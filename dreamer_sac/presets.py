@@ -10,7 +10,6 @@ config is printed and saved by every run.
 from __future__ import annotations
 
 import json
-import platform
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
@@ -143,11 +142,3 @@ def print_config(cfg: Config) -> None:
     for line in describe_fields(Config):
         print("  " + line)
 
-
-def machine_description() -> str:
-    import os
-
-    import torch
-
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
-    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, {gpu}, torch {torch.__version__}"

@@ -16,7 +16,7 @@ from dreamer_sac.agents.baselines_config import DreamerV3Config
 from dreamer_sac.agents.dreamerv3 import (BoundedNormalActor, DreamerV3Agent, TwoHotCritic, actor_loss,
                                           continue_weights, critic_loss, start_mask)
 from dreamer_sac.replay import SequenceReplay
-from dreamer_sac.training.guards import NonFiniteError
+from dreamer_sac.utils.guards import NonFiniteError
 from dreamer_sac.world_model.config import WorldModelConfig
 from dreamer_sac.world_model.distributions import make_bins, symexp, twohot_decode
 

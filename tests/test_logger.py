@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from dreamer_sac.training.guards import NonFiniteError, check_finite, grad_norm_or_raise
+from dreamer_sac.utils.guards import NonFiniteError, check_finite, grad_norm_or_raise
 from dreamer_sac.training.logger import Logger, read_metrics
 
 

@@ -10,7 +10,7 @@ from torch.distributions import Normal
 
 from dreamer_sac.agents.baselines_config import PPOConfig
 from dreamer_sac.agents.ppo import PPOAgent, clipped_surrogate, explained_variance, gaussian_entropy, gaussian_log_prob
-from dreamer_sac.training.guards import NonFiniteError
+from dreamer_sac.utils.guards import NonFiniteError
 from dreamer_sac.world_model.config import WorldModelConfig
 
 IMAGE, VEC, ACT = (5, 32, 32), 125, 2

@@ -113,7 +113,7 @@ def test_sigkill_then_resume_loses_at_most_one_interval(tmp_path):
 @pytest.mark.slow
 def test_nonfinite_loss_stops_with_name_after_saving(tmp_path, monkeypatch):
     from dreamer_sac.agents import dreamer_sac as ds
-    from dreamer_sac.training.guards import NonFiniteError
+    from dreamer_sac.utils.guards import NonFiniteError
 
     calls = {"n": 0}
     original = ds.DreamerSACAgent.update

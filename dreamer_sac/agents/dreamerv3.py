@@ -54,7 +54,7 @@ from dreamer_sac.agents.baselines_config import DreamerV3Config
 from dreamer_sac.agents.sac import mlp
 from dreamer_sac.agents.targets import ReturnNormalizer, lambda_returns, rollout_weights
 from dreamer_sac.data import SequenceBatch, start_mask
-from dreamer_sac.training.guards import NonFiniteError, check_finite
+from dreamer_sac.utils.guards import NonFiniteError, check_finite
 from dreamer_sac.world_model.config import WorldModelConfig
 from dreamer_sac.world_model.distributions import make_bins, twohot_cross_entropy, twohot_decode
 from dreamer_sac.world_model.model import WorldModel

@@ -49,7 +49,7 @@ from dreamer_sac.agents.baselines_config import PPOConfig
 from dreamer_sac.agents.encoder import ObservationEncoder
 from dreamer_sac.agents.sac import mlp
 from dreamer_sac.agents.targets import gae
-from dreamer_sac.training.guards import check_finite
+from dreamer_sac.utils.guards import check_finite
 from dreamer_sac.world_model.config import WorldModelConfig
 
 Tensor = torch.Tensor

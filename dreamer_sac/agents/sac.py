@@ -18,7 +18,7 @@ from torch import nn
 
 import contextlib
 
-from dreamer_sac.training.guards import check_finite
+from dreamer_sac.utils.guards import check_finite
 
 from .config import SACConfig
 from .targets import one_step_target

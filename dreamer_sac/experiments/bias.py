@@ -197,7 +197,7 @@ def load_replay(run_dir: Path):
 
 def main(args) -> int:
     """``dreamer-sac experiment bias [--run RUN] --out DIR [--set horizon=5 --set trajectories=512]``."""
-    from dreamer_sac.presets import machine_description
+    from dreamer_sac.utils.machine import machine_description
     from dreamer_sac.training.run import load_agent
 
     out_dir = Path(args.out)

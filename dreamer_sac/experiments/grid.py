@@ -407,7 +407,7 @@ def _finish(state: GridState, result: Dict[str, Any]) -> None:
 # ----------------------------------------------------------------------------- entry points
 def run_grid(name: str, out_dir, opts: GridOptions, runner: Optional[CommandRunner] = None) -> Dict[str, Any]:
     """Run (or continue) grid ``name`` under ``out_dir``; returns the final grid.json content."""
-    from dreamer_sac.presets import machine_description
+    from dreamer_sac.utils.machine import machine_description
 
     if name not in GRIDS:
         raise ConfigError(f"unknown experiment grid {name!r}: known {list(GRIDS)}")

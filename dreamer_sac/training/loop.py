@@ -31,7 +31,7 @@ from dreamer_sac.envs.workers import EnvFactory, EnvWorker, LocalEnv, WorkerErro
 from dreamer_sac.replay import SequenceReplay
 from dreamer_sac.training.checkpoint import latest_checkpoint, load_checkpoint, restore_rng, save_checkpoint
 from dreamer_sac.training.evaluation import EpisodeStats, evaluate_policy, summarize_episodes
-from dreamer_sac.training.guards import NonFiniteError
+from dreamer_sac.utils.guards import NonFiniteError
 from dreamer_sac.training.logger import Logger
 from dreamer_sac.utils.atomic import atomic_write_json, json_safe
 
@@ -269,7 +269,7 @@ class Trainer:
         final = self.evaluate(final_episodes) if final_episodes > 0 else {}
         if final:
             self.logger.log(counters["step"], final, "eval")
-        from dreamer_sac.presets import machine_description
+        from dreamer_sac.utils.machine import machine_description
 
         result = {"stop_reason": stop_reason, "counters": dict(counters), "final_eval": final,
                   "machine": machine_description(), "algo": self.cfg.algo, "preset": self.cfg.preset,

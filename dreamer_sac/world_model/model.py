@@ -14,7 +14,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..data import SequenceBatch
-from ..training.guards import check_finite
+from ..utils.guards import check_finite
 from ..utils.precision import autocast
 from .config import GRAD_HEAD_GROUPS, WorldModelConfig
 from .distributions import make_bins, symexp, symlog, twohot_cross_entropy, twohot_decode

@@ -1,0 +1,37 @@
+"""``dreamer-sac eval``: the deterministic policy of a run or checkpoint on a chosen task."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from dreamer_sac.training.evaluation import evaluate, make_eval_task, markdown_table
+from dreamer_sac.training.run import load_agent
+from dreamer_sac.utils.atomic import atomic_write_json, atomic_write_text, json_safe
+
+
+def main(args) -> int:
+    """``dreamer-sac eval RUN_OR_CHECKPOINT --scenarios {train,test,long} [--seeds A-B] [--map CC]
+    [--traffic-density D] [--set env.KEY=VALUE ...] [--episodes N] [--video] [--name NAME]``."""
+    cfg, agent, step, run_dir = load_agent(args.path, device=args.device)
+    task = make_eval_task(cfg.env, args.scenarios, seeds=args.seeds, map=args.map,
+                          traffic_density=args.traffic_density, sets=args.set, name=args.name)
+    # the simulator runs in its own worker: torch threads must leave it a core (2 threads fighting
+    # the simulator on 2 cores made acting several times slower)
+    torch.set_num_threads(cfg.train.resolved_threads)
+    out_dir = Path(args.out) if args.out else run_dir
+    video = out_dir / f"eval_{task.label}.gif" if args.video else None
+    res = evaluate(agent, task, args.episodes, video_path=video, timeout=cfg.train.env_timeout,
+                   worker_name=f"eval-{task.label}")
+    summary = res["summary"]
+    result = {"path": str(args.path), "algo": cfg.algo, "preset": cfg.preset, "seed": cfg.seed, "step": step,
+              "scenarios": task.label, "task": res["task"], "seconds": res["seconds"], "summary": summary,
+              "episodes": res["episodes"]}
+    atomic_write_json(out_dir / f"eval_{task.label}.json", json_safe(result))
+    md = markdown_table(summary, f"{cfg.algo} ({cfg.preset}, seed {cfg.seed}, step {step}) on `{task.label}`")
+    md += "\n" + task.markdown()
+    atomic_write_text(out_dir / f"eval_{task.label}.md", md)
+    print(md)
+    print(f"wrote {out_dir / f'eval_{task.label}.json'}")
+    return 0

@@ -97,6 +97,16 @@ class ScenarioSet:
         """Inclusive (first, last) map seed."""
         return self.start_seed, self.start_seed + self.num_scenarios - 1
 
+    def pick(self, rng, options: Optional[dict] = None) -> int:
+        """The scenario index of a reset: ``options["scenario"]`` (0-based, checked) if given, else
+        uniform from ``rng`` (the env's ``np_random``). Shared by every environment of the task."""
+        if options and "scenario" in options:
+            index = int(options["scenario"])
+            if not 0 <= index < self.num_scenarios:
+                raise ValueError(f"scenario {index} is outside the {self.name!r} set (0..{self.num_scenarios - 1})")
+            return index
+        return int(rng.integers(self.num_scenarios))
+
 
 def as_scenario_set(scenarios) -> ScenarioSet:
     """A set name (``train``/``test``/``long``) or a :class:`ScenarioSet` -> ScenarioSet."""

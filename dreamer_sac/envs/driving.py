@@ -239,13 +239,7 @@ class MetaDriveCCEnv(gym.Env):
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         super().reset(seed=seed)
-        if options and "scenario" in options:
-            index = int(options["scenario"])
-            if not 0 <= index < self.num_scenarios:
-                raise ValueError(f"scenario {index} is outside the {self.scenario_set!r} set (0..{self.num_scenarios - 1})")
-        else:
-            index = int(self.np_random.integers(self.num_scenarios))
-        self.scenario = index
+        index = self.scenario = self.scenarios.pick(self.np_random, options)
         obs, _ = self._env.reset(seed=self.start_seed + index)
         vehicle = self._env.agent
         self._distance = 0.0

@@ -88,13 +88,7 @@ class FakeDrivingEnv(gym.Env):
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         super().reset(seed=seed)
-        if options and "scenario" in options:
-            index = int(options["scenario"])
-            if not 0 <= index < self.num_scenarios:
-                raise ValueError(f"scenario {index} is outside the {self.scenario_set!r} set (0..{self.num_scenarios - 1})")
-        else:
-            index = int(self.np_random.integers(self.num_scenarios))
-        self.scenario = index
+        index = self.scenario = self.scenarios.pick(self.np_random, options)
         self._drift = self._drift_of(self.start_seed + index)
         self._x, self._y, self._v, self._t = 0.0, 0.0, 0.0, 0
         return self._obs(), {"scenario": index, "map_seed": self.start_seed + index, "route_length": ROAD_LENGTH}

@@ -1,0 +1,177 @@
+"""Summarise a learning screen: several arms (configs) x seeds of finished runs, compared at equal
+env steps on their evaluations (issue 12: "a table with every seed's numbers per change").
+
+    python benchmarks/screen.py --arm new=/work/runs/new_s0,/work/runs/new_s1,/work/runs/new_s2 \
+        --arm old=/work/runs/old_s0,/work/runs/old_s1,/work/runs/old_s2 \
+        --out benchmarks/results/learning_cpu/screen_decode_mask --title "..." --command "..."
+
+Reads each run's ``metrics.jsonl`` (``eval/*`` records: the periodic evaluations and the final
+one) and ``config.json``; writes ``OUT.json`` (every seed's numbers at every evaluated step, the
+mean over seeds with a 95% percentile-bootstrap interval, and the difference of the arms' means
+with its bootstrap interval, seeds resampled independently per arm), ``OUT.md`` and ``OUT.png``.
+The first arm is the reference of the differences. A run without a final evaluation is reported
+with what it has (``final`` null).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Dict, List
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from dreamer_sac.experiments.stats import bootstrap_ci  # noqa: E402
+
+KEYS = ("return_mean", "success_rate", "crash_rate", "out_of_road_rate", "route_completion_mean", "avg_speed_kmh")
+
+
+def read_evals(run: Path) -> List[Dict[str, float]]:
+    out = []
+    for line in (run / "metrics.jsonl").read_text().splitlines():
+        if not line.strip():
+            continue
+        rec = json.loads(line)
+        ev = {k[5:]: v for k, v in rec.items() if k.startswith("eval/")}
+        if ev:
+            ev["step"] = rec["step"]
+            out.append(ev)
+    return out
+
+
+def diff_ci(a: np.ndarray, b: np.ndarray, n: int = 4000, seed: int = 0):
+    """mean(b) - mean(a) and a percentile-bootstrap 95% interval (seeds resampled per arm)."""
+    rng = np.random.default_rng(seed)
+    ia = rng.integers(0, len(a), (n, len(a)))
+    ib = rng.integers(0, len(b), (n, len(b)))
+    boot = b[ib].mean(1) - a[ia].mean(1)
+    low, high = np.quantile(boot, [0.025, 0.975])
+    return float(b.mean() - a.mean()), float(low), float(high)
+
+
+def summarise(arms: Dict[str, List[Path]]) -> dict:
+    result = {"arms": {}, "differences": {}}
+    finals: Dict[str, Dict[str, np.ndarray]] = {}
+    for name, runs in arms.items():
+        seeds = {}
+        for run in runs:
+            cfg = json.loads((run / "config.json").read_text())
+            evals = read_evals(run)
+            final = evals[-1] if evals and evals[-1].get("episodes", 0) >= 50 else None
+            seeds[str(cfg["seed"])] = {
+                "run": run.name,
+                "evals": [{k: e.get(k) for k in ("step", "episodes", *KEYS)} for e in evals],
+                "final": None if final is None else {k: final.get(k) for k in ("step", "episodes", *KEYS)},
+            }
+        arm = {"seeds": seeds, "final_mean": {}}
+        for key in KEYS:
+            vals = np.array([s["final"][key] for s in seeds.values() if s["final"] is not None], dtype=float)
+            if len(vals):
+                mean, low, high = bootstrap_ci(vals)
+                arm["final_mean"][key] = {"mean": mean, "low": low, "high": high, "n": int(len(vals))}
+                finals.setdefault(name, {})[key] = vals
+        result["arms"][name] = arm
+    names = list(arms)
+    ref = names[0]
+    for other in names[1:]:
+        if ref in finals and other in finals:
+            result["differences"][f"{other} - {ref}"] = {
+                key: dict(zip(("mean", "low", "high"), diff_ci(finals[ref][key], finals[other][key])))
+                for key in KEYS if key in finals[ref] and key in finals[other]}
+    return result
+
+
+def markdown(result: dict, title: str, command: str) -> str:
+    lines = [f"# {title}", "", "Command:", "", "```bash", command, "```", ""]
+    lines += ["## Final evaluation (deterministic policy, 50 test scenarios), every seed", "",
+              "| arm | seed | env steps | test return | success | crash | out of road | route completion | speed (km/h) |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, arm in result["arms"].items():
+        for seed, s in sorted(arm["seeds"].items()):
+            f = s["final"]
+            if f is None:
+                lines.append(f"| {name} | {seed} | — | (no final evaluation) | | | | | |")
+                continue
+            lines.append(f"| {name} | {seed} | {f['step']:,} | {f['return_mean']:.1f} | {100 * f['success_rate']:.0f}% | "
+                         f"{100 * f['crash_rate']:.0f}% | {100 * f['out_of_road_rate']:.0f}% | "
+                         f"{100 * f['route_completion_mean']:.0f}% | {f['avg_speed_kmh']:.1f} |")
+        m = arm["final_mean"]
+        if m:
+            r, sr = m["return_mean"], m["success_rate"]
+            lines.append(f"| **{name} mean** (95% CI over seeds) | n={r['n']} | | **{r['mean']:.1f}** [{r['low']:.1f}, {r['high']:.1f}] | "
+                         f"{100 * sr['mean']:.0f}% [{100 * sr['low']:.0f}, {100 * sr['high']:.0f}] | "
+                         f"{100 * m['crash_rate']['mean']:.0f}% | {100 * m['out_of_road_rate']['mean']:.0f}% | "
+                         f"{100 * m['route_completion_mean']['mean']:.0f}% | {m['avg_speed_kmh']['mean']:.1f} |")
+    if result["differences"]:
+        lines += ["", "## Differences of the means (bootstrap 95% interval, seeds resampled per arm)", "",
+                  "| comparison | test return | success | crash |", "|---|---:|---:|---:|"]
+        for name, d in result["differences"].items():
+            r, s, c = d["return_mean"], d["success_rate"], d["crash_rate"]
+            lines.append(f"| {name} | {r['mean']:+.1f} [{r['low']:+.1f}, {r['high']:+.1f}] | "
+                         f"{100 * s['mean']:+.0f} [{100 * s['low']:+.0f}, {100 * s['high']:+.0f}] pp | "
+                         f"{100 * c['mean']:+.0f} [{100 * c['low']:+.0f}, {100 * c['high']:+.0f}] pp |")
+    lines += ["", "## Periodic evaluations (10 test scenarios; the last row of each run is the final 50-scenario one)", "",
+              "| arm | seed | " + " | ".join(["step: return / success / crash"]) + " |", "|---|---:|---|"]
+    for name, arm in result["arms"].items():
+        for seed, s in sorted(arm["seeds"].items()):
+            cells = "; ".join(f"{e['step']:,}: {e['return_mean']:.0f} / {100 * e['success_rate']:.0f}% / "
+                              f"{100 * (e.get('crash_rate') or 0):.0f}%" for e in s["evals"])
+            lines.append(f"| {name} | {seed} | {cells} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for i, (name, arm) in enumerate(result["arms"].items()):
+        for j, s in enumerate(arm["seeds"].values()):
+            steps = [e["step"] for e in s["evals"]]
+            rets = [e["return_mean"] for e in s["evals"]]
+            ax.plot(steps, rets, color=f"C{i}", alpha=0.8, marker="o", ms=3, label=name if j == 0 else None)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("test return (deterministic)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--arm", action="append", required=True, help="NAME=RUN_DIR,RUN_DIR,... (first arm = reference)")
+    p.add_argument("--out", required=True, help="output path without extension")
+    p.add_argument("--title", default="Learning screen")
+    p.add_argument("--command", default="(not recorded)")
+    p.add_argument("--note", default="", help="extra markdown appended (machine, commit, caveats)")
+    args = p.parse_args(argv)
+    arms = {}
+    for spec in args.arm:
+        name, _, runs = spec.partition("=")
+        if not runs:
+            raise SystemExit(f"--arm {spec!r}: expected NAME=RUN_DIR,RUN_DIR,...")
+        arms[name] = [Path(r) for r in runs.split(",")]
+        for r in arms[name]:
+            if not (r / "metrics.jsonl").is_file():
+                raise SystemExit(f"--arm {name}: {r} has no metrics.jsonl")
+    result = summarise(arms)
+    result["title"], result["command"] = args.title, args.command
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
+    out.with_suffix(".md").write_text(markdown(result, args.title, args.command) + ("\n" + args.note + "\n" if args.note else ""))
+    plot(result, out.with_suffix(".png"))
+    print(out.with_suffix(".md").read_text())
+
+
+if __name__ == "__main__":
+    main()

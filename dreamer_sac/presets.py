@@ -13,6 +13,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
+from dreamer_sac.agents import registry
 from dreamer_sac.agents.baselines_config import DreamerV3Config, ModelFreeSACConfig, PPOConfig
 from dreamer_sac.agents.config import DreamerSACConfig, SACConfig
 from dreamer_sac.config import ConfigError, apply_overrides, describe_fields, parse_set_args, to_dict
@@ -20,12 +21,12 @@ from dreamer_sac.envs.config import EnvConfig
 from dreamer_sac.training.config import TrainConfig
 from dreamer_sac.world_model.config import WorldModelConfig
 
-ALGOS = ("dreamer-sac", "dreamerv3", "sac", "ppo")
+ALGOS = registry.AlgoNames()  # the registered algorithms, live (dreamer_sac/agents/registry.py)
 
 
 @dataclass
 class Config:
-    algo: str = field(default="dreamer-sac", metadata={"help": "Algorithm.", "choices": list(ALGOS)})
+    algo: str = field(default="dreamer-sac", metadata={"help": "Algorithm (agents/registry.py).", "choices": ALGOS})
     preset: str = field(default="paper", metadata={"help": "Preset the config was built from (informational)."})
     seed: int = field(default=0, metadata={"help": "Random seed of torch, numpy, replay sampling and env scenario order."})
     device: str = field(default="auto", metadata={"help": "torch device: auto (cuda if available), cpu, cuda, cuda:N."})
@@ -99,13 +100,9 @@ PRESETS: Dict[str, Dict[str, Any]] = {
     },
 }
 
-# Per-algorithm adjustments that sit on top of a preset (same ordered-override mechanism).
-ALGO_PRESETS: Dict[str, Dict[str, Dict[str, Any]]] = {
-    "cpu": {
-        "sac": {"train": {"train_ratio": 0.25}, "sac_baseline": {"batch_size": 128}},
-        "ppo": {},
-    },
-}
+def algo_preset(preset: str, algo: str) -> Mapping[str, Any]:
+    """The per-algorithm adjustments on top of ``preset`` (the algorithm's registry entry holds them)."""
+    return registry.get(algo).presets.get(preset, {})
 
 
 def resolve(algo: str, preset: str, sets: Sequence[str] | Mapping[str, Any] = (), seed: Optional[int] = None,
@@ -117,7 +114,7 @@ def resolve(algo: str, preset: str, sets: Sequence[str] | Mapping[str, Any] = ()
         raise ConfigError(f"--preset {preset!r}: allowed values are {sorted(PRESETS)}")
     cfg = Config()
     apply_overrides(cfg, PRESETS[preset])
-    apply_overrides(cfg, ALGO_PRESETS.get(preset, {}).get(algo, {}))
+    apply_overrides(cfg, algo_preset(preset, algo))
     cfg.algo = algo
     cfg.preset = preset
     overrides = parse_set_args(sets) if not isinstance(sets, Mapping) else dict(sets)

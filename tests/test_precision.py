@@ -9,7 +9,7 @@ import pytest
 import torch
 from helpers import random_sequence_batch
 
-from dreamer_sac.agents import make_agent
+from dreamer_sac.agents import make_agent, registry
 from dreamer_sac.config import ConfigError
 from dreamer_sac.presets import resolve
 from dreamer_sac.training.checkpoint import load_checkpoint, save_checkpoint
@@ -130,7 +130,7 @@ def debug_batch(cfg, seed=0):
                                  seed=seed, structured=True)
 
 
-@pytest.mark.parametrize("algo", ["dreamer-sac", "dreamerv3"])
+@pytest.mark.parametrize("algo", registry.world_model_algos())
 def test_bf16_world_model_step_keeps_float32_params_grads_losses(algo):
     cfg, agent = build(algo, "bf16")
     wm = agent.world_model
@@ -179,7 +179,7 @@ def test_bf16_training_steps_stay_finite_and_learn():
     assert last["total_loss"] < first
 
 
-@pytest.mark.parametrize("algo", ["dreamer-sac", "dreamerv3"])
+@pytest.mark.parametrize("algo", registry.world_model_algos())
 def test_bf16_evaluation_acting_is_deterministic(algo):
     cfg, agent = build(algo, "bf16")
     agent.eval()

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dreamer_sac.agents import registry
 from dreamer_sac.cli import main as cli_main
 from dreamer_sac.training.logger import read_metrics
 
@@ -160,7 +161,7 @@ def test_dead_simulator_worker_is_restarted_and_episode_dropped(tmp_path, monkey
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algo", ["dreamerv3", "sac", "ppo"])
+@pytest.mark.parametrize("algo", [a for a in registry.names() if a != "dreamer-sac"])
 def test_every_baseline_trains_end_to_end_on_the_real_task(tmp_path, algo):
     out = tmp_path / algo
     sets = ["train.total_steps=100", "train.prefill=30", "train.log_every=20"]

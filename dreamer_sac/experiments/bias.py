@@ -26,6 +26,7 @@ from typing import Any, Dict, Iterator, List, Optional
 import numpy as np
 import torch
 
+from dreamer_sac.agents import registry
 from dreamer_sac.config import ConfigError, parse_set_args
 from dreamer_sac.experiments import paper_numbers
 from dreamer_sac.experiments.imagination import rollout
@@ -179,7 +180,7 @@ def find_bias_run(out_dir: Path) -> Optional[Path]:
             algo = json.loads(cfg_path.read_text()).get("algo")
         except (OSError, ValueError):
             continue
-        if algo in ("dreamer-sac", "dreamerv3") and (cfg_path.parent / "checkpoints").is_dir():
+        if algo in registry.world_model_algos() and (cfg_path.parent / "checkpoints").is_dir():
             return cfg_path.parent
     return None
 

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
+from dreamer_sac.agents import registry
 from dreamer_sac.config import ConfigError, parse_set_args
 from dreamer_sac.experiments import paper_numbers
 from dreamer_sac.utils.atomic import atomic_write_json
@@ -95,7 +96,7 @@ def _ablation_cells() -> Tuple[Cell, ...]:
 GRIDS: Dict[str, GridSpec] = {
     "compare": GridSpec(
         "compare",
-        tuple(Cell(algo, algo, {}, algo) for algo in ("dreamer-sac", "dreamerv3", "sac", "ppo")),
+        tuple(Cell(algo, algo, {}, algo) for algo in registry.compare_algos()),
         ("long", "test"),
         "Fig. 3 (training return) and Table 2 (generalization on the long road): the four methods",
     ),

@@ -1,0 +1,120 @@
+"""The algorithm registry: one :class:`AlgoSpec` per algorithm, read by everything that lists or
+builds algorithms (``presets.ALGOS`` and ``Config.algo``, the CLI's ``--algo`` choices, the
+per-algorithm preset blocks, the compare grid, the parametrised tests, :func:`make_agent`).
+
+A new algorithm is one module with an :class:`~dreamer_sac.agents.base.Agent` subclass plus one
+``register(AlgoSpec(...))`` call (docs/architecture.md, "Adding an algorithm")::
+
+    register(AlgoSpec("my-algo", build=lambda cfg, device, shape: MyAgent(cfg.sac, device=device, **shape),
+                      summary="SAC with a twist", presets={"cpu": {"train": {"train_ratio": 0.5}}}))
+
+Importing this module imports neither torch nor any agent: ``build`` imports its agent when called.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Dict, Iterator, Mapping, Sequence, Tuple
+
+# build(cfg, device, shape) -> Agent, with shape = {"image_shape", "vector_dim", "action_dim"}
+Builder = Callable[[Any, Any, Dict[str, Any]], Any]
+
+
+@dataclass(frozen=True)
+class AlgoSpec:
+    name: str  # the value of --algo / Config.algo
+    build: Builder
+    summary: str = ""
+    # per-preset override blocks applied on top of the preset (same mechanism as presets.PRESETS)
+    presets: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    world_model: bool = False  # has a world model: `dreamer-sac imagine` and the bias analysis apply
+    compare: bool = True  # a method of the compare grid (Fig. 3, Table 2)
+
+
+_REGISTRY: Dict[str, AlgoSpec] = {}
+
+
+def register(spec: AlgoSpec, replace: bool = False) -> AlgoSpec:
+    """Add ``spec``; a second spec of the same name is an error unless ``replace``."""
+    if spec.name in _REGISTRY and not replace:
+        raise ValueError(f"algorithm {spec.name!r} is already registered")
+    _REGISTRY[spec.name] = spec
+    return spec
+
+
+def unregister(name: str) -> None:
+    _REGISTRY.pop(name, None)
+
+
+def get(name: str) -> AlgoSpec:
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise KeyError(f"unknown algo {name!r}: registered are {list(_REGISTRY)}") from None
+
+
+def names() -> Tuple[str, ...]:
+    return tuple(_REGISTRY)
+
+
+def world_model_algos() -> Tuple[str, ...]:
+    return tuple(n for n, s in _REGISTRY.items() if s.world_model)
+
+
+def compare_algos() -> Tuple[str, ...]:
+    return tuple(n for n, s in _REGISTRY.items() if s.compare)
+
+
+class AlgoNames(Sequence):
+    """A live, read-only view of the registered names (so a registration made after import shows
+    up in ``ALGOS``, ``Config.algo``'s choices and the CLI's ``--algo`` choices)."""
+
+    def __getitem__(self, index):
+        return names()[index]
+
+    def __len__(self) -> int:
+        return len(_REGISTRY)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(names())
+
+    def __contains__(self, name: object) -> bool:
+        return name in _REGISTRY
+
+    def __repr__(self) -> str:
+        return repr(names())
+
+
+# ----------------------------------------------------------------------------- the paper's four
+def _dreamer_sac(cfg, device, shape):
+    from dreamer_sac.agents.dreamer_sac import DreamerSACAgent
+
+    return DreamerSACAgent(cfg.world_model, cfg.sac, cfg.dreamer_sac, batch_size=cfg.train.batch_size,
+                           seq_len=cfg.train.seq_len, device=device, **shape)
+
+
+def _dreamerv3(cfg, device, shape):
+    from dreamer_sac.agents.dreamerv3 import DreamerV3Agent
+
+    return DreamerV3Agent(cfg.world_model, cfg.dreamerv3, batch_size=cfg.train.batch_size,
+                          seq_len=cfg.train.seq_len, device=device, **shape)
+
+
+def _sac(cfg, device, shape):
+    from dreamer_sac.agents.model_free_sac import ModelFreeSACAgent
+
+    return ModelFreeSACAgent(cfg.world_model, cfg.sac, cfg.sac_baseline, device=device, **shape)
+
+
+def _ppo(cfg, device, shape):
+    from dreamer_sac.agents.ppo import PPOAgent
+
+    return PPOAgent(cfg.world_model, cfg.ppo, device=device, **shape)
+
+
+register(AlgoSpec("dreamer-sac", _dreamer_sac, "SAC on world-model latents, real + imagined (the paper's method)",
+                  world_model=True))
+register(AlgoSpec("dreamerv3", _dreamerv3, "DreamerV3 actor-critic on the same world model", world_model=True))
+register(AlgoSpec("sac", _sac, "model-free SAC on the same encoder",
+                  presets={"cpu": {"train": {"train_ratio": 0.25}, "sac_baseline": {"batch_size": 128}}}))
+register(AlgoSpec("ppo", _ppo, "PPO on the same encoder"))

@@ -1,0 +1,109 @@
+"""The algorithm registry: a toy algorithm registered from outside the package (here) is listed by
+``ALGOS``, accepted by ``Config`` and the CLI, gets its per-preset block, and trains, checkpoints
+and evaluates through the ``dreamer-sac train`` / ``eval`` code path on the simulator-free task."""
+
+from __future__ import annotations
+
+import json
+from typing import Dict
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from dreamer_sac.agents import registry
+from dreamer_sac.agents.base import Agent, obs_to_tensors
+from dreamer_sac.cli import build_parser
+from dreamer_sac.cli import main as cli_main
+from dreamer_sac.config import ConfigError
+from dreamer_sac.presets import ALGOS, resolve
+from dreamer_sac.training.logger import read_metrics
+
+TOY = "toy-bc"
+
+
+class ToyBehaviourCloning(Agent):
+    """A tanh-linear policy on the vector observation, regressed onto the replay's actions."""
+
+    algo = TOY
+
+    def __init__(self, vector_dim: int, action_dim: int, lr: float, batch_size: int, device):
+        super().__init__(device)
+        self.policy = nn.Linear(vector_dim, action_dim).to(self.device)
+        self.opt = torch.optim.Adam(self.policy.parameters(), lr=lr)
+        self.batch_size = batch_size
+
+    def act(self, obs, prev_action, is_first, state, explore):
+        _image, vector = obs_to_tensors(obs, self.device)
+        with torch.no_grad():
+            action = torch.tanh(self.policy(vector))
+        if explore:
+            action = (action + 0.1 * torch.randn_like(action)).clamp(-1.0, 1.0)
+        return action.cpu().numpy().astype(np.float32), state
+
+    def update(self, replay) -> Dict[str, float]:
+        batch = replay.sample_transitions(self.batch_size, self.device)
+        loss = (torch.tanh(self.policy(batch.vector[:, 0])) - batch.action[:, 0]).pow(2).mean()
+        self.opt.zero_grad()
+        loss.backward()
+        self.opt.step()
+        return {"toy/loss": float(loss.item())}
+
+    def optimizers(self):
+        return {"policy": self.opt}
+
+
+def _build(cfg, device, shape):
+    return ToyBehaviourCloning(shape["vector_dim"], shape["action_dim"], cfg.sac.actor_lr, cfg.train.batch_size, device)
+
+
+@pytest.fixture
+def toy():
+    spec = registry.register(registry.AlgoSpec(TOY, _build, "behaviour cloning (test only)", compare=False,
+                                               presets={"debug": {"train": {"batch_size": 8}}}))
+    yield spec
+    registry.unregister(TOY)
+
+
+def test_the_papers_four_are_registered():
+    assert tuple(ALGOS) == ("dreamer-sac", "dreamerv3", "sac", "ppo")
+    assert registry.world_model_algos() == ("dreamer-sac", "dreamerv3")
+    assert registry.compare_algos() == tuple(ALGOS)
+    with pytest.raises(ValueError, match="already registered"):
+        registry.register(registry.AlgoSpec("sac", _build))
+
+
+def test_a_registered_algorithm_is_listed_everywhere(toy):
+    assert TOY in ALGOS and list(ALGOS)[-1] == TOY
+    assert TOY not in registry.compare_algos()
+    cfg = resolve(TOY, "debug")
+    assert cfg.algo == TOY and cfg.train.batch_size == 8  # its own preset block applied
+    assert build_parser().parse_args(["train", "--algo", TOY]).algo == TOY
+
+
+def test_an_unregistered_algorithm_is_a_config_error():
+    with pytest.raises(ConfigError, match="allowed values"):
+        resolve(TOY, "debug")
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "--algo", TOY])
+
+
+def test_a_toy_algorithm_trains_checkpoints_and_evaluates_through_the_cli(toy, tmp_path):
+    out = tmp_path / "run"
+    sets = ["env.kind=fake", "train.async_env=false", "train.total_steps=60", "train.prefill=20",
+            "train.checkpoint_every=30", "train.log_every=20", "train.train_ratio=0.5"]
+    argv = ["train", "--algo", TOY, "--preset", "debug", "--out", str(out), "--no-progress"]
+    for s in sets:
+        argv += ["--set", s]
+    assert cli_main(argv) == 0
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["algo"] == TOY and summary["counters"]["step"] == 60
+    assert summary["counters"]["updates"] == 20  # (60 - 20) * 0.5
+    losses = [r["train/toy/loss"] for r in read_metrics(out / "metrics.jsonl") if "train/toy/loss" in r]
+    assert losses and all(np.isfinite(losses))
+    assert summary["final_eval"]["episodes"] == 1
+    # the checkpoint loads back into the toy agent and evaluates like any other run
+    assert cli_main(["eval", str(out), "--scenarios", "test", "--episodes", "1"]) == 0
+    result = json.loads((out / "eval_test.json").read_text())
+    assert result["algo"] == TOY and result["summary"]["episodes"] == 1

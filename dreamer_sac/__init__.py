@@ -124,25 +124,15 @@ def train(config: "Config", run_dir, minutes: Optional[float] = None, progress: 
     does (config.json, metrics.jsonl, checkpoints/, replay/, train_summary.json). Returns the
     summary: ``counters``, ``final_eval`` (test metrics; empty when ``train.final_eval_episodes=0``),
     ``stop_reason``. Load the result with :func:`load`."""
-    import shutil
-    from pathlib import Path
-
     from dreamer_sac.agents import make_agent
-    from dreamer_sac.config import ConfigError
     from dreamer_sac.envs.config import check_metadrive_options
-    from dreamer_sac.training.loop import CHECKPOINT_DIR, Trainer
-    from dreamer_sac.training.run import CONFIG_FILE, setup_torch
-    from dreamer_sac.utils.atomic import atomic_write_json
+    from dreamer_sac.training.loop import Trainer
+    from dreamer_sac.training.run import new_run_dir, setup_torch
 
     config.validate()
     config.env.metadrive = check_metadrive_options(config.env.metadrive)
-    run_dir = Path(run_dir)
-    if (run_dir / CONFIG_FILE).exists() or (run_dir / CHECKPOINT_DIR).exists():
-        if not overwrite:
-            raise ConfigError(f"{run_dir} already holds a run: pass overwrite=True to start afresh")
-        shutil.rmtree(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(run_dir / CONFIG_FILE, config.to_dict())
+    run_dir = new_run_dir(config, run_dir, overwrite,
+                          f"{run_dir} already holds a run: pass overwrite=True to start afresh").path
     device = setup_torch(config)
     agent = make_agent(config, device)
     trainer = Trainer(config, agent, run_dir, progress=progress, minutes=minutes)

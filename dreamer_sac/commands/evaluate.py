@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import torch
 
 from dreamer_sac.training.evaluation import evaluate, make_eval_task, markdown_table
 from dreamer_sac.training.run import load_agent
 from dreamer_sac.utils.atomic import atomic_write_json, atomic_write_text, json_safe
+from dreamer_sac.utils.rundir import RunDir
 
 
 def main(args) -> int:
@@ -20,18 +19,18 @@ def main(args) -> int:
     # the simulator runs in its own worker: torch threads must leave it a core (2 threads fighting
     # the simulator on 2 cores made acting several times slower)
     torch.set_num_threads(cfg.train.resolved_threads)
-    out_dir = Path(args.out) if args.out else run_dir
-    video = out_dir / f"eval_{task.label}.gif" if args.video else None
+    out = RunDir(args.out if args.out else run_dir)
+    video = out.eval_video(task.label) if args.video else None
     res = evaluate(agent, task, args.episodes, video_path=video, timeout=cfg.train.env_timeout,
                    worker_name=f"eval-{task.label}")
     summary = res["summary"]
     result = {"path": str(args.path), "algo": cfg.algo, "preset": cfg.preset, "seed": cfg.seed, "step": step,
               "scenarios": task.label, "task": res["task"], "seconds": res["seconds"], "summary": summary,
               "episodes": res["episodes"]}
-    atomic_write_json(out_dir / f"eval_{task.label}.json", json_safe(result))
+    atomic_write_json(out.eval_json(task.label), json_safe(result))
     md = markdown_table(summary, f"{cfg.algo} ({cfg.preset}, seed {cfg.seed}, step {step}) on `{task.label}`")
     md += "\n" + task.markdown()
-    atomic_write_text(out_dir / f"eval_{task.label}.md", md)
+    atomic_write_text(out.eval_markdown(task.label), md)
     print(md)
-    print(f"wrote {out_dir / f'eval_{task.label}.json'}")
+    print(f"wrote {out.eval_json(task.label)}")
     return 0

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 import sys
 from pathlib import Path
 from typing import Tuple
@@ -15,11 +14,12 @@ from dreamer_sac.agents.base import resolve_device
 from dreamer_sac.config import ConfigError
 from dreamer_sac.presets import Config, resolve
 from dreamer_sac.training.checkpoint import latest_checkpoint
-from dreamer_sac.training.loop import CHECKPOINT_DIR, Trainer, TrainingStopped
-from dreamer_sac.training.run import CONFIG_FILE, RUN_INFO_FILE, default_run_dir, read_run_config, setup_torch
+from dreamer_sac.training.loop import Trainer, TrainingStopped
+from dreamer_sac.training.run import default_run_dir, new_run_dir, read_run_config, setup_torch
 from dreamer_sac.utils.atomic import atomic_write_json
 from dreamer_sac.utils.machine import machine_description
 from dreamer_sac.utils.precision import resolve_precision
+from dreamer_sac.utils.rundir import RunDir
 
 
 def prepare(args) -> Tuple[Config, Path, bool]:
@@ -31,20 +31,15 @@ def prepare(args) -> Tuple[Config, Path, bool]:
         cfg = read_run_config(run_dir)
         if args.device:
             cfg.device = args.device
-        if latest_checkpoint(run_dir / CHECKPOINT_DIR) is None:
+        if latest_checkpoint(RunDir(run_dir).checkpoints) is None:
             raise ConfigError(f"--resume {run_dir}: it has no checkpoint yet; start it again without --resume")
         return cfg, run_dir, True
     cfg = resolve(args.algo, args.preset, args.set, seed=args.seed, device=args.device)
     # an impossible precision for this device (bf16 on a CUDA card without it) fails before anything is written
     resolve_precision(cfg.train.precision, resolve_device(cfg.device))
     run_dir = Path(args.out) if args.out else default_run_dir(cfg)
-    if (run_dir / CONFIG_FILE).exists() or (run_dir / CHECKPOINT_DIR).exists():
-        if not args.overwrite:
-            raise ConfigError(f"--out {run_dir} already holds a run: use --resume {run_dir} to continue it "
-                              f"or --overwrite to start afresh")
-        shutil.rmtree(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(run_dir / CONFIG_FILE, cfg.to_dict())
+    new_run_dir(cfg, run_dir, args.overwrite, f"--out {run_dir} already holds a run: use --resume {run_dir} to "
+                                              f"continue it or --overwrite to start afresh")
     return cfg, run_dir, False
 
 
@@ -54,12 +49,12 @@ def main(args) -> int:
     print(f"[dreamer-sac] {'resuming' if resume else 'training'} {cfg.algo} (preset {cfg.preset}, seed {cfg.seed}) "
           f"on {device}; run directory {run_dir}", flush=True)
     print(f"[dreamer-sac] machine: {machine_description()}", flush=True)
-    print(f"[dreamer-sac] resolved config saved to {run_dir / CONFIG_FILE}:", flush=True)
+    print(f"[dreamer-sac] resolved config saved to {RunDir(run_dir).config}:", flush=True)
     print(json.dumps(cfg.to_dict(), indent=None)[:4000], flush=True)
     agent = make_agent(cfg, device)
     print(f"[dreamer-sac] precision: {agent.precision} (train.precision={cfg.train.precision} on {device}; "
-          f"saved in {run_dir / RUN_INFO_FILE} and train_summary.json)", flush=True)
-    atomic_write_json(run_dir / RUN_INFO_FILE, {"precision": agent.precision, "precision_requested": cfg.train.precision,
+          f"saved in {RunDir(run_dir).run_info} and {RunDir.SUMMARY})", flush=True)
+    atomic_write_json(RunDir(run_dir).run_info, {"precision": agent.precision, "precision_requested": cfg.train.precision,
                                                 "device": str(device), "torch": torch.__version__,
                                                 "machine": machine_description(), "resumed": resume})
     counts = agent.parameter_counts()

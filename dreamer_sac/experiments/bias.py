@@ -31,6 +31,7 @@ from dreamer_sac.config import ConfigError, parse_set_args
 from dreamer_sac.experiments import paper_numbers
 from dreamer_sac.experiments.imagination import rollout
 from dreamer_sac.utils.atomic import atomic_write_json
+from dreamer_sac.utils.rundir import RunDir
 
 BIAS_FILE = "bias.json"
 
@@ -173,14 +174,14 @@ def find_bias_run(out_dir: Path) -> Optional[Path]:
     out_dir = Path(out_dir)
     for key in ("A3/seed0", "dreamer-sac/seed0", "H5/seed0", "."):
         cand = out_dir / key
-        if (cand / "config.json").exists() and (cand / "checkpoints").is_dir():
+        if RunDir(cand).config.exists() and RunDir(cand).checkpoints.is_dir():
             return cand
-    for cfg_path in sorted(out_dir.rglob("config.json")):
+    for cfg_path in sorted(out_dir.rglob(RunDir.CONFIG)):
         try:
             algo = json.loads(cfg_path.read_text()).get("algo")
         except (OSError, ValueError):
             continue
-        if algo in registry.world_model_algos() and (cfg_path.parent / "checkpoints").is_dir():
+        if algo in registry.world_model_algos() and RunDir(cfg_path.parent).checkpoints.is_dir():
             return cfg_path.parent
     return None
 
@@ -189,7 +190,7 @@ def load_replay(run_dir: Path):
     """The run's saved replay, in a buffer sized to what was saved (not to the training capacity)."""
     from dreamer_sac.replay import SequenceReplay
 
-    directory = Path(run_dir) / "replay"
+    directory = RunDir(run_dir).replay
     if not directory.is_dir():
         raise ConfigError(f"{run_dir} has no replay/ directory: the model-bias analysis reads the run's replay")
     manifest = SequenceReplay.read_manifest(directory)

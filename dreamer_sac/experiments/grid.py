@@ -35,10 +35,10 @@ from dreamer_sac.agents import registry
 from dreamer_sac.config import ConfigError, parse_set_args
 from dreamer_sac.experiments import paper_numbers
 from dreamer_sac.utils.atomic import atomic_write_json
+from dreamer_sac.utils.rundir import RunDir
 
 GRID_FILE = "grid.json"
 LOG_DIR = "logs"
-SUMMARY_FILE = "train_summary.json"
 CELLS_ENV = "DREAMER_SAC_GRID_CELLS"  # comma-separated cell names: run only these (e.g. a quick check)
 RAY_RESOURCES_ENV = "DREAMER_SAC_RAY_RESOURCES"  # JSON resources of one Ray task, default {"num_cpus": 1}
 STDERR_TAIL_CHARS = 2000
@@ -187,12 +187,12 @@ def cli_prefix() -> List[str]:
 def run_action(run_dir: Path, eval_sets: Sequence[str]) -> str:
     """What a run directory needs: skip (finished and evaluated), eval, resume or fresh."""
     from dreamer_sac.training.checkpoint import CheckpointError, latest_checkpoint
-    from dreamer_sac.training.loop import CHECKPOINT_DIR
 
-    if (run_dir / SUMMARY_FILE).exists():
-        return "skip" if all((run_dir / f"eval_{s}.json").exists() for s in eval_sets) else "eval"
+    run = RunDir(run_dir)
+    if run.summary.exists():
+        return "skip" if all(run.eval_json(s).exists() for s in eval_sets) else "eval"
     try:
-        has_ckpt = latest_checkpoint(run_dir / CHECKPOINT_DIR) is not None
+        has_ckpt = latest_checkpoint(run.checkpoints) is not None
     except CheckpointError:  # a dangling pointer: no usable checkpoint
         has_ckpt = False
     return "resume" if has_ckpt else "fresh"
@@ -257,7 +257,7 @@ def plan(spec: GridSpec, out_dir: Path, opts: GridOptions) -> Tuple[List[Cell], 
             if action == "skip":
                 eval_sets: List[str] = []
             elif action == "eval":  # trained: only the evaluations that are missing
-                eval_sets = [s for s in spec.eval_sets if not (run_dir / f"eval_{s}.json").exists()]
+                eval_sets = [s for s in spec.eval_sets if not RunDir(run_dir).eval_json(s).exists()]
             else:  # (re)trained: evaluate the new weights on every set
                 eval_sets = list(spec.eval_sets)
             for scenarios in eval_sets:
@@ -265,13 +265,13 @@ def plan(spec: GridSpec, out_dir: Path, opts: GridOptions) -> Tuple[List[Cell], 
                 commands.append((f"eval_{scenarios}", cli_prefix() + [
                     "eval", str(run_dir), "--scenarios", scenarios, "--episodes", str(episodes[cell.name])]
                     + video + device))
-            expected = [SUMMARY_FILE] + [f"eval_{s}.json" for s in spec.eval_sets]
+            expected = [RunDir.SUMMARY] + [RunDir(run_dir).eval_json(s).name for s in spec.eval_sets]
             tasks.append(RunTask(key, cell.name, seed, str(run_dir), str(log_dir), action, commands, expected))
     return cells, tasks, episodes
 
 
 def _check_existing_run(run_dir: Path, cell: Cell, preset: str) -> None:
-    path = run_dir / "config.json"
+    path = RunDir(run_dir).config
     if not path.exists():
         return
     try:

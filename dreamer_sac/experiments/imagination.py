@@ -27,8 +27,7 @@ import numpy as np
 import torch
 
 from dreamer_sac.config import ConfigError
-
-IMAGINE_PREFIX = "imagine_"
+from dreamer_sac.utils.rundir import RunDir
 
 
 def world_model_of(obj) -> Any:
@@ -264,7 +263,7 @@ def main(args) -> int:
         worker.close()
     result = imagine_episode(agent, episode, args.context, args.horizon)
     imag = result["imagination"]
-    path = Path(args.out) if args.out else run_dir / f"{IMAGINE_PREFIX}{args.scenarios}.gif"
+    path = Path(args.out) if args.out else RunDir(run_dir).imagine_video(args.scenarios)
     title = f"{cfg.algo} step {step}, {args.scenarios} scenario {args.scenario}"
     write_gif(imagination_frames(result, title), path, fps=args.fps)
     err = np.abs(imag.reward - result["real_reward"])

@@ -26,6 +26,7 @@ from dreamer_sac.experiments import paper_numbers as paper
 from dreamer_sac.training.evaluation import END_STATES
 from dreamer_sac.experiments.stats import bootstrap_ci, common_grid, finite_or_nan, fmt_ci, smooth
 from dreamer_sac.utils.atomic import TMP_MARK, atomic_write_text
+from dreamer_sac.utils.rundir import RunDir
 
 REPORT_FILE = "report.md"
 FIGURE_DIR = "figures"
@@ -126,7 +127,7 @@ def _read_json(path: Path) -> Optional[Dict[str, Any]]:
 def _visible(path: Path, root: Path) -> bool:
     """Not inside a temporary (half-written) or checkpoint directory."""
     parts = path.relative_to(root).parts
-    return not any(TMP_MARK in p or p in ("checkpoints", "replay", "tb", FIGURE_DIR) for p in parts)
+    return not any(TMP_MARK in p or p in RunDir.INTERNAL_DIRS + (FIGURE_DIR,) for p in parts)
 
 
 def _rel(path: Path, root: Path) -> str:
@@ -137,23 +138,24 @@ def _rel(path: Path, root: Path) -> str:
 def load_run(path: Path, root: Path) -> Optional[RunLog]:
     from dreamer_sac.training.logger import read_metrics
 
-    config = _read_json(path / "config.json")
+    run = RunDir(path)
+    config = _read_json(run.config)
     if config is None:
         return None
     metrics: List[Dict[str, Any]] = []
-    if (path / "metrics.jsonl").exists():
+    if run.metrics.exists():
         try:
             metrics = read_metrics(path, strict=False)
         except OSError:
             metrics = []
     evals = {}
-    for p in sorted(path.glob("eval_*.json")):
+    for p in run.eval_jsons():
         data = _read_json(p)
         if data is not None and isinstance(data.get("summary"), dict):
-            evals[str(data.get("scenarios") or p.stem[len("eval_"):])] = data
+            evals[str(data.get("scenarios") or RunDir.eval_label(p))] = data
     return RunLog(path=path, rel=_rel(path, root), config=config, metrics=metrics,
-                  summary=_read_json(path / "train_summary.json"), evals=evals, gifs=sorted(path.glob("eval_*.gif")),
-                  imaginations=sorted(path.glob("imagine_*.gif")))
+                  summary=_read_json(run.summary), evals=evals, gifs=run.eval_videos(),
+                  imaginations=run.imagine_videos())
 
 
 @dataclass
@@ -189,7 +191,7 @@ class Logs:
 def collect(root) -> Logs:
     """Every run, grid and bias analysis under ``root``, runs grouped (see the module docstring)."""
     root = Path(root)
-    run_dirs = sorted({p.parent for p in root.rglob("config.json") if _visible(p, root)})
+    run_dirs = sorted({p.parent for p in root.rglob(RunDir.CONFIG) if _visible(p, root)})
     runs = [r for r in (load_run(p, root) for p in run_dirs) if r is not None]
     grids = []
     for p in sorted(root.rglob("grid.json")):
@@ -694,7 +696,7 @@ class Report:
                 meta = _read_json(g.with_suffix(".json")) or {}
                 what = (f"context {meta.get('context')}, {meta.get('horizon')} open-loop steps, "
                         f"|r_pred - r_real| {meta.get('reward_mae', float('nan')):.3f}/step") if meta else "open loop"
-                heads.append(f"imagination, `{g.stem[len('imagine_'):]}` ({what})")
+                heads.append(f"imagination, `{RunDir.eval_label(g)}` ({what})")
                 cells.append(f"![{r.group} seed {r.seed} imagination]({rel})<br>[{rel}]({rel})")
             self.add(f"{r.group} seed {r.seed}:")
             self.add(_table(heads, [cells]))

@@ -27,9 +27,9 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
 import torch
 
 from dreamer_sac.utils.atomic import atomic_write_text
+from dreamer_sac.utils.rundir import RunDir
 
 PathLike = Union[str, os.PathLike]
-METRICS_FILE = "metrics.jsonl"
 
 
 def _scan(text: str, where: str, strict: bool) -> List[Tuple[str, dict]]:
@@ -62,7 +62,7 @@ def read_metrics(path: PathLike, strict: bool = True) -> List[dict]:
     line. A corrupt line in the middle raises ValueError (``strict``) or is skipped with a warning."""
     p = Path(path)
     if p.is_dir():
-        p = p / METRICS_FILE
+        p = RunDir(p).metrics
     text = p.read_text(encoding="utf-8", errors="replace")
     return [rec for _line, rec in _scan(text, str(p), strict)]
 
@@ -113,7 +113,7 @@ class Logger:
     ) -> None:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.path = self.run_dir / METRICS_FILE
+        self.path = RunDir(self.run_dir).metrics
         self.resume_step = None if resume_step is None else int(resume_step)
         if self.path.exists():
             self._repair()
@@ -123,7 +123,7 @@ class Logger:
             from torch.utils.tensorboard import SummaryWriter
 
             kwargs = {} if self.resume_step is None else {"purge_step": self.resume_step + 1}
-            self._tb = SummaryWriter(log_dir=str(tb_dir or self.run_dir / "tb"), **kwargs)
+            self._tb = SummaryWriter(log_dir=str(tb_dir or RunDir(self.run_dir).tensorboard), **kwargs)
 
     def _repair(self) -> None:
         """Drop a torn last line and, when resuming, every line past ``resume_step`` (atomic rewrite)."""

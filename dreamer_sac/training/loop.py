@@ -14,13 +14,11 @@ the price of overlapping simulation with learning (``train.async_env=false`` rem
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import random
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, Optional
 
 import numpy as np
 import torch
@@ -34,9 +32,7 @@ from dreamer_sac.training.evaluation import EpisodeStats, evaluate_policy, summa
 from dreamer_sac.utils.guards import NonFiniteError
 from dreamer_sac.training.logger import Logger
 from dreamer_sac.utils.atomic import atomic_write_json, json_safe
-
-REPLAY_DIR = "replay"
-CHECKPOINT_DIR = "checkpoints"
+from dreamer_sac.utils.rundir import RunDir
 
 
 class TrainingStopped(RuntimeError):
@@ -72,6 +68,7 @@ class Trainer:
         self.tcfg = cfg.train
         self.agent = agent
         self.run_dir = Path(run_dir)
+        self.files = RunDir(run_dir)
         self.progress = progress
         self.minutes = minutes
         env_cfg = cfg.env
@@ -93,23 +90,23 @@ class Trainer:
     def _checkpoint(self) -> Path:
         """Replay first, then the checkpoint that names how many replay rows belong to it, so a
         kill between the two leaves the previous checkpoint consistent (extra rows are ignored)."""
-        self.replay.save(self.run_dir / REPLAY_DIR)
+        self.replay.save(self.files.replay)
         state = {"counters": dict(self.counters), "replay_rows": int(self.replay.total_added),
                  "replay_rng": self.replay.rng_state(), "action_rng": self.action_rng.bit_generator.state,
                  "config": self.cfg.to_dict()}
-        return save_checkpoint(self.run_dir / CHECKPOINT_DIR, self.counters["step"], {"agent": self.agent},
+        return save_checkpoint(self.files.checkpoints, self.counters["step"], {"agent": self.agent},
                                self.agent.optimizers(), self.agent.extra_state(), state,
                                keep=self.tcfg.keep_checkpoints)
 
     def _restore(self) -> int:
-        ckpt = latest_checkpoint(self.run_dir / CHECKPOINT_DIR)
+        ckpt = latest_checkpoint(self.files.checkpoints)
         if ckpt is None:
-            raise TrainingStopped(f"--resume {self.run_dir}: no checkpoint found under {self.run_dir / CHECKPOINT_DIR}")
+            raise TrainingStopped(f"--resume {self.run_dir}: no checkpoint found under {self.files.checkpoints}")
         loaded = load_checkpoint(ckpt, {"agent": self.agent}, self.agent.optimizers())
         state = loaded["state"]
         self.agent.load_extra_state(loaded["extra_tensors"])
         self.counters.update(state["counters"])
-        self.replay.load(self.run_dir / REPLAY_DIR, upto=int(state["replay_rows"]))
+        self.replay.load(self.files.replay, upto=int(state["replay_rows"]))
         self.replay.set_rng_state(state["replay_rng"])
         self.action_rng.bit_generator.state = state["action_rng"]
         restore_rng(loaded)
@@ -275,7 +272,7 @@ class Trainer:
                   "machine": machine_description(), "algo": self.cfg.algo, "preset": self.cfg.preset,
                   "seed": self.cfg.seed, "precision": getattr(self.agent, "precision", "fp32"),
                   "precision_requested": self.cfg.train.precision}
-        atomic_write_json(self.run_dir / "train_summary.json", json_safe(result))
+        atomic_write_json(self.files.summary, json_safe(result))
         return result
 
     def _learn(self, step: int, acc: _MeanAccumulator) -> float:

@@ -2,15 +2,7 @@
 (a trained agent from a run or checkpoint directory). The ``train`` command is
 :mod:`dreamer_sac.commands.train`.
 
-Run directory layout::
-
-    RUN/config.json          resolved config (written before training starts)
-    RUN/metrics.jsonl        train/ and eval/ metrics, one JSON object per line
-    RUN/tb/                  TensorBoard events (same names)
-    RUN/checkpoints/ckpt_*/  safetensors weights + optimiser state + counters/RNG (latest -> newest)
-    RUN/replay/              the real replay, chunked (for --resume)
-    RUN/run_info.json        resolved precision and device of the latest start (written before training)
-    RUN/train_summary.json   counters and the final evaluation
+The run directory's files are named by :class:`~dreamer_sac.utils.rundir.RunDir`.
 """
 
 from __future__ import annotations
@@ -26,10 +18,9 @@ from dreamer_sac.agents.base import resolve_device
 from dreamer_sac.config import ConfigError
 from dreamer_sac.presets import Config, config_from_dict
 from dreamer_sac.training.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, resolve_checkpoint
-from dreamer_sac.training.loop import CHECKPOINT_DIR, seed_everything
-
-CONFIG_FILE = "config.json"
-RUN_INFO_FILE = "run_info.json"  # how this (latest) start of the run executes: resolved precision, device
+from dreamer_sac.training.loop import seed_everything
+from dreamer_sac.utils.atomic import atomic_write_json
+from dreamer_sac.utils.rundir import RunDir
 
 
 def default_run_dir(cfg: Config) -> Path:
@@ -37,7 +28,7 @@ def default_run_dir(cfg: Config) -> Path:
 
 
 def read_run_config(run_dir: Path) -> Config:
-    path = Path(run_dir) / CONFIG_FILE
+    path = RunDir(run_dir).config
     try:
         data = json.loads(path.read_text())
     except FileNotFoundError:
@@ -45,6 +36,19 @@ def read_run_config(run_dir: Path) -> Config:
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path} is not valid JSON ({exc})") from None
     return config_from_dict(data)
+
+
+def new_run_dir(cfg: Config, run_dir, overwrite: bool, held: str) -> RunDir:
+    """Make ``run_dir`` a fresh run directory holding ``cfg`` as its config.json. One that already
+    holds a run is deleted with ``overwrite``, else a ConfigError with the message ``held``."""
+    run = RunDir(run_dir)
+    if run.holds_run():
+        if not overwrite:
+            raise ConfigError(held)
+        run.clear()
+    run.path.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(run.config, cfg.to_dict())
+    return run
 
 
 def setup_torch(cfg: Config) -> torch.device:
@@ -61,17 +65,17 @@ def load_agent(path, device: Optional[str] = None):
     path = Path(path)
     if not path.exists():
         raise ConfigError(f"{path} does not exist")
-    if (path / CONFIG_FILE).exists():
+    if RunDir(path).config.exists():
         run_dir = path
-        ckpt = latest_checkpoint(path / CHECKPOINT_DIR)
+        ckpt = latest_checkpoint(RunDir(path).checkpoints)
         if ckpt is None:
-            raise ConfigError(f"{path} has no checkpoint under {path / CHECKPOINT_DIR}")
+            raise ConfigError(f"{path} has no checkpoint under {RunDir(path).checkpoints}")
     else:
         try:
             ckpt = resolve_checkpoint(path)
         except CheckpointError as exc:
             raise ConfigError(str(exc)) from None
-        run_dir = ckpt.parent.parent if ckpt.parent.name == CHECKPOINT_DIR else ckpt.parent
+        run_dir = ckpt.parent.parent if ckpt.parent.name == RunDir.CHECKPOINTS else ckpt.parent
     probe = load_checkpoint(ckpt, None, None, strict=False)
     cfg = config_from_dict(probe["state"]["config"])
     if device:

@@ -1,0 +1,32 @@
+"""RunDir names every file of a run directory (the layout documented in docs/architecture.md)."""
+
+from __future__ import annotations
+
+from dreamer_sac.utils.rundir import RunDir
+
+
+def test_run_dir_names_the_layout(tmp_path):
+    run = RunDir(tmp_path)
+    assert (run.config.name, run.run_info.name, run.metrics.name, run.summary.name) == (
+        "config.json", "run_info.json", "metrics.jsonl", "train_summary.json")
+    assert (run.checkpoints.name, run.replay.name, run.tensorboard.name) == ("checkpoints", "replay", "tb")
+    assert run.eval_json("long").name == "eval_long.json" and run.eval_markdown("long").name == "eval_long.md"
+    assert run.eval_video("test").name == "eval_test.gif" and run.imagine_video("test").name == "imagine_test.gif"
+    assert RunDir.eval_label(run.eval_json("test-seeds5000-5009")) == "test-seeds5000-5009"
+    assert RunDir.eval_label(run.imagine_video("long")) == "long"
+    assert RunDir(run).path == tmp_path
+
+
+def test_run_dir_lists_evaluations_and_knows_a_started_run(tmp_path):
+    run = RunDir(tmp_path / "run")
+    run.path.mkdir()
+    assert not run.holds_run()
+    for name in ("eval_test.json", "eval_long.json", "eval_test.gif", "imagine_test.gif", "other.json"):
+        (run.path / name).write_text("{}")
+    assert [p.name for p in run.eval_jsons()] == ["eval_long.json", "eval_test.json"]
+    assert [p.name for p in run.eval_videos()] == ["eval_test.gif"]
+    assert [p.name for p in run.imagine_videos()] == ["imagine_test.gif"]
+    run.checkpoints.mkdir()
+    assert run.holds_run()
+    run.clear()
+    assert not run.path.exists()

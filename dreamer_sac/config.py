@@ -92,18 +92,6 @@ def _coerce(value: Any, tp, where: str) -> Any:
     return value
 
 
-def _check_choices(obj, prefix: str) -> None:
-    for f in fields(obj):
-        value = getattr(obj, f.name)
-        choices = f.metadata.get("choices")
-        if choices is None:
-            continue
-        values = value if isinstance(value, (tuple, list)) else [value]
-        for v in values:
-            if v not in choices:
-                raise ConfigError(f"{prefix}{f.name}={value!r}: allowed values are {list(choices)}")
-
-
 def set_path(cfg: Any, dotted: str, value: Any) -> None:
     """Set ``cfg.a.b = value`` with type coercion; unknown keys raise ConfigError listing the known ones."""
     parts = dotted.split(".")
@@ -158,13 +146,6 @@ def parse_set_args(items: Sequence[str]) -> Dict[str, str]:
 
 def to_dict(cfg: Any) -> Dict[str, Any]:
     return dataclasses.asdict(cfg)
-
-
-def from_dict(cls, data: Mapping[str, Any]):
-    """Rebuild a config tree from :func:`to_dict` output (used when resuming a run)."""
-    cfg = cls()
-    apply_overrides(cfg, data)
-    return cfg
 
 
 def describe_fields(cls, prefix: str = "") -> List[str]:

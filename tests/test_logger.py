@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from dreamer_sac.utils.guards import NonFiniteError, check_finite, grad_norm_or_raise
+from dreamer_sac.utils.guards import NonFiniteError, check_finite
 from dreamer_sac.training.logger import Logger, read_metrics
 
 
@@ -126,17 +126,3 @@ def test_check_finite_costs_one_sync_on_success(monkeypatch):
     check_finite({f"l{i}": torch.tensor(float(i)) for i in range(10)})
     assert len(calls) == 1
 
-
-def test_grad_norm_or_raise_clips_and_raises_on_nonfinite():
-    p = torch.nn.Parameter(torch.zeros(2))
-    q = torch.nn.Parameter(torch.zeros(1))  # no grad: ignored
-    p.grad = torch.tensor([3.0, 4.0])
-    norm = grad_norm_or_raise([p, q], 1.0, "critic")
-    assert norm.item() == pytest.approx(5.0) and p.grad.norm().item() == pytest.approx(1.0, rel=1e-5)
-    p.grad = torch.tensor([3.0, 4.0])
-    assert grad_norm_or_raise(iter([p]), None, "critic").item() == pytest.approx(5.0)
-    assert torch.equal(p.grad, torch.tensor([3.0, 4.0]))  # measure only
-    p.grad = torch.tensor([math.nan, 1.0])
-    with pytest.raises(NonFiniteError) as ei:
-        grad_norm_or_raise([p], 1.0, "critic")
-    assert ei.value.name == "critic" and ei.value.what == "gradient norm"

@@ -12,7 +12,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import traceback
-from typing import Any, Callable, List, Optional, Sequence
+from typing import Any, Callable, Optional
 
 import numpy as np
 
@@ -220,34 +220,6 @@ class LocalEnv:
 
     def close(self) -> None:
         self.env.close()
-
-
-class EnvPool:
-    """N workers stepped in parallel (each in its own process): ``step`` sends all actions first,
-    then collects all results, so the simulators run concurrently."""
-
-    def __init__(self, factories: Sequence[Callable[[], Any]], timeout: float = 120.0):
-        self.workers: List[EnvWorker] = [EnvWorker(f, timeout=timeout, name=f"env{i}") for i, f in enumerate(factories)]
-
-    def __len__(self) -> int:
-        return len(self.workers)
-
-    def reset(self, seeds: Optional[Sequence[Optional[int]]] = None, options: Optional[Sequence[Optional[dict]]] = None):
-        n = len(self.workers)
-        seeds = list(seeds) if seeds is not None else [None] * n
-        options = list(options) if options is not None else [None] * n
-        for w, s, o in zip(self.workers, seeds, options):
-            w._send("reset", {"seed": s, "options": o})
-        return [w._result("reset") for w in self.workers]
-
-    def step(self, actions):
-        for w, a in zip(self.workers, actions):
-            w.step_async(a)
-        return [w.step_wait() for w in self.workers]
-
-    def close(self) -> None:
-        for w in self.workers:
-            w.close()
 
 
 class EnvFactory:

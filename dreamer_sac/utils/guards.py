@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Iterable, Mapping, Optional, Union
+from typing import Mapping, Optional, Union
 
 import torch
 
@@ -18,10 +18,6 @@ class NonFiniteError(RuntimeError):
         self.what = what
         self.value = value
         super().__init__(f"non-finite {what} {name!r}" + ("" if value is None else f" (value {value})"))
-
-
-def _is_finite_host(v: torch.Tensor) -> bool:
-    return bool(torch.isfinite(v.detach()).all().item())
 
 
 def check_finite(losses: Mapping[str, Number], what: str = "loss") -> None:
@@ -46,22 +42,3 @@ def check_finite(losses: Mapping[str, Number], what: str = "loss") -> None:
                 value = float(v.detach().float().reshape(-1)[~torch.isfinite(v.detach().reshape(-1))][0].item()) if v.numel() else None
                 raise NonFiniteError(name, what, value)
 
-
-def grad_norm_or_raise(
-    parameters: Union[torch.Tensor, Iterable[torch.Tensor]],
-    max_norm: Optional[float],
-    name: str,
-    norm_type: float = 2.0,
-) -> torch.Tensor:
-    """Clip gradients to ``max_norm`` (None/inf: measure only) and return the pre-clip total norm.
-
-    Raises :class:`NonFiniteError` (``what="gradient norm"``) naming ``name`` when the norm is NaN/inf
-    (one device sync). Gradients may already have been scaled by a NaN factor then: skip the
-    optimiser step. Parameters without ``.grad`` are ignored; none at all gives a norm of 0.
-    """
-    params = [parameters] if isinstance(parameters, torch.Tensor) else list(parameters)
-    limit = float("inf") if max_norm is None else float(max_norm)
-    norm = torch.nn.utils.clip_grad_norm_(params, limit, norm_type=norm_type, error_if_nonfinite=False)
-    if not _is_finite_host(norm):
-        raise NonFiniteError(name, "gradient norm", float(norm.item()))
-    return norm

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-import dreamer_sac.replay as replay_mod
+import dreamer_sac.replay.persistence as replay_mod
 from dreamer_sac.data import FIELDS
 from dreamer_sac.replay import SequenceReplay
 

@@ -115,4 +115,4 @@ def test_random_policy_is_far_below_an_oracle():
         v = min(env._v + ACCEL, V_MAX)
         return np.array([np.clip(-(env._drift * v / V_MAX + env._y) / STEER, -1, 1), 1.0])
 
-    assert mean_return(lambda: rng.uniform(-1, 1, 2)) < 0.0 < 50.0 < mean_return(oracle)
+    assert mean_return(lambda: rng.uniform(-1, 1, 2)) < 10.0 < 50.0 < mean_return(oracle)

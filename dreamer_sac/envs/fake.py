@@ -39,7 +39,7 @@ V_MAX = 10.0  # m/s
 ACCEL = 2.5  # m/s per decision at full throttle
 STEER = 0.25  # lane half-widths per decision at full steering
 DT = 0.4  # seconds per decision (MetaDrive's 20 x 0.02 s)
-MAX_DRIFT = 0.25  # |d| of the most drifting scenario, lane half-widths per decision at V_MAX
+MAX_DRIFT = 0.12  # |d| of the most drifting scenario, lane half-widths per decision at V_MAX
 
 
 class FakeDrivingEnv(gym.Env):

@@ -13,6 +13,7 @@ from helpers import random_sequence_batch
 from dreamer_sac.agents import dreamer_sac as ds
 from dreamer_sac.agents.config import DreamerSACConfig, SACConfig
 from dreamer_sac.agents.dreamer_sac import DreamerSACAgent, build_sac_rows, real_transitions
+from dreamer_sac.agents.world_model_agent import Rollout
 from dreamer_sac.data import start_mask
 from dreamer_sac.replay import SequenceReplay
 from dreamer_sac.world_model.config import WorldModelConfig
@@ -56,7 +57,7 @@ def test_imagined_rows_count_and_real_targets(monkeypatch):
     batch = random_sequence_batch(B, T, IMAGE, 125, 2, seed=2)
     post, _ = agent.world_model.observe(batch.image, batch.vector, batch.action, batch.is_first)
     monkeypatch.setattr(agent.sac, "soft_value", lambda feat: torch.full(feat.shape[:-1], 2.0))
-    rows = build_sac_rows(agent.world_model, agent.sac, agent.cfg, post, batch)
+    rows = build_sac_rows(agent, post, batch)
     valid = (batch.is_last[:, :-1] == 0) & (batch.is_first[:, 1:] == 0)
     assert rows.n_real == int(valid.sum())
     live = int(start_mask(batch).sum())
@@ -75,7 +76,7 @@ def test_horizon_zero_is_real_only_and_use_real_false_is_imagined_only(horizon, 
     agent = tiny_agent(horizon=horizon, use_real=use_real)
     batch = random_sequence_batch(B, T, IMAGE, 125, 2, seed=3)
     post, _ = agent.world_model.observe(batch.image, batch.vector, batch.action, batch.is_first)
-    rows = build_sac_rows(agent.world_model, agent.sac, agent.cfg, post, batch)
+    rows = build_sac_rows(agent, post, batch)
     assert (rows.n_real == 0) == n_real_zero
     assert rows.n_imagined == int(start_mask(batch).sum()) * per_start
     assert rows.critic_feat.shape[0] == rows.n_real + rows.n_imagined
@@ -91,10 +92,11 @@ def test_imagined_targets_wiring_hand_computed(monkeypatch):
     conts = torch.tensor([[1.0] * N, [0.0] * N, [1.0] * N])
     conts[:, 0] = 1.0  # start 0 never terminates
     feats = torch.zeros(4, N, F)
-    monkeypatch.setattr(ds, "imagine", lambda wm, sac, start, h: (feats, torch.zeros(3, N, 2), rewards, conts))
+    fixed = Rollout(feats, torch.zeros(3, N, 2), torch.zeros(3, N, 2), rewards, conts)
+    monkeypatch.setattr(agent, "imagine", lambda policy, start, h: fixed)
     monkeypatch.setattr(agent.sac, "soft_value", lambda feat: torch.full(feat.shape[:-1], 10.0))
     agent.cfg.use_real = False
-    rows = build_sac_rows(agent.world_model, agent.sac, agent.cfg, post, batch)
+    rows = build_sac_rows(agent, post, batch)
     y = rows.critic_target.reshape(3, N)
     g = 0.99
     # start 0 (all continues 1): y_0 = 1 + g 2 + g^2 3 + g^3 10; y_1 = 2 + g 3 + g^2 10; y_2 = 3 + g 10
@@ -104,7 +106,7 @@ def test_imagined_targets_wiring_hand_computed(monkeypatch):
     torch.testing.assert_close(y[:, 1], torch.tensor([1 + g * 2, 2.0, 3 + g * 10]))
     # ablation A7 (1-step): y_k = r_k + g c_k V(s_{k+1})
     agent.cfg.td_target = "1step"
-    y1 = build_sac_rows(agent.world_model, agent.sac, agent.cfg, post, batch).critic_target.reshape(3, N)
+    y1 = build_sac_rows(agent, post, batch).critic_target.reshape(3, N)
     torch.testing.assert_close(y1[:, 1], torch.tensor([1 + g * 10, 2.0, 3 + g * 10]))
 
 
@@ -173,13 +175,13 @@ def test_terminal_starts_are_masked_and_the_switch_restores_every_start():
     assert torch.equal(dead, expected) and dead.any()
     agent = tiny_agent(horizon=2)
     post, _ = agent.world_model.observe(batch.image, batch.vector, batch.action, batch.is_first)
-    masked = build_sac_rows(agent.world_model, agent.sac, agent.cfg, post, batch)
+    masked = build_sac_rows(agent, post, batch)
     # the imagined rows at k = 0 are the features of exactly the live starts, in order
     feat = agent.world_model.feature(post).detach().reshape(B * T, -1)
     k0 = masked.critic_feat[masked.n_real: masked.n_real + masked.n_imagined // 2]
     torch.testing.assert_close(k0, feat[~dead.reshape(-1)])
     agent.cfg.mask_terminal_starts = False
-    full = build_sac_rows(agent.world_model, agent.sac, agent.cfg, post, batch)
+    full = build_sac_rows(agent, post, batch)
     assert full.n_imagined == B * T * 2 and full.n_starts_masked == 0
 
 
@@ -197,11 +199,11 @@ def test_reach_weighting_weighs_imagined_rows_by_the_product_of_earlier_continue
         return {"reward": torch.zeros(shape), "cont": c}
 
     monkeypatch.setattr(agent.world_model, "heads", heads)
-    rows = build_sac_rows(agent.world_model, agent.sac, agent.cfg, post, batch)
+    rows = build_sac_rows(agent, post, batch)
     n = rows.n_imagined // 3
     assert torch.all(rows.weight[: rows.n_real] == 1.0)
     imag = rows.weight[rows.n_real:].reshape(3, n)
     for k, w in enumerate([1.0, 0.5, 0.5 * 0.2]):
         torch.testing.assert_close(imag[k], torch.full((n,), w))
     agent.cfg.imagined_weighting = "none"
-    assert build_sac_rows(agent.world_model, agent.sac, agent.cfg, post, batch).weight is None
+    assert build_sac_rows(agent, post, batch).weight is None

@@ -75,7 +75,7 @@ class PPOConfig:
     clip: float = field(default=0.2, metadata={"help": "Clip range of the surrogate (SB3: 0.2)."})
     entropy_coef: float = field(default=0.0, metadata={"help": "Entropy bonus (SB3: 0.0)."})
     value_coef: float = field(default=0.5, metadata={"help": "Value-loss weight (SB3: 0.5)."})
-    max_grad_norm: float = field(default=0.5, metadata={"help": "Gradient clip (SB3: 0.5)."})
+    max_grad_norm: float = field(default=0.5, metadata={"help": "Gradient clip (SB3: 0.5; <= 0: off)."})
     units: int = field(default=256, metadata={"help": "Hidden units of the policy and value MLPs (paper: 2x256)."})
     layers: int = field(default=2, metadata={"help": "Hidden layers of the policy and value MLPs."})
     normalize_advantage: bool = field(default=True, metadata={"help": "Normalise advantages per minibatch (SB3: True)."})

@@ -40,19 +40,17 @@ Imagined rollout of length H from start s_0 = sg(posterior(b, t))::
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Mapping, Optional, Tuple
+from typing import Dict, Optional, Tuple
 
-import numpy as np
 import torch
 
-from dreamer_sac.agents.base import Agent, obs_to_tensors
 from dreamer_sac.agents.config import DreamerSACConfig, SACConfig
 from dreamer_sac.agents.sac import SAC
 from dreamer_sac.agents.targets import (imagined_nstep_targets, imagined_onestep_targets, one_step_target,
                                         rollout_weights)
+from dreamer_sac.agents.world_model_agent import WorldModelAgent
 from dreamer_sac.data import SequenceBatch, start_mask
 from dreamer_sac.world_model.config import WorldModelConfig
-from dreamer_sac.world_model.model import WorldModel
 
 
 @dataclass
@@ -86,33 +84,12 @@ def real_transitions(feat: torch.Tensor, batch: SequenceBatch) -> Tuple[torch.Te
     return s, a, r, c, s_next
 
 
-@torch.no_grad()
-def imagine(world_model: WorldModel, sac: SAC, start, horizon: int):
-    """Roll the prior forward ``horizon`` steps with the current actor from every start state.
-
-    Returns features (H+1, N, F), actions (H, N, A), rewards (H, N), continues (H, N).
-    The heads run once over all H*N (state, action) pairs.
-    """
-    state = start
-    feats = [world_model.feature(state)]
-    actions = []
-    for _ in range(horizon):
-        action = sac.act(feats[-1])  # a sample of the current actor (its log-density is not needed here)
-        state = world_model.imagine_step(state, action)
-        actions.append(action)
-        feats.append(world_model.feature(state))
-    feat = torch.stack(feats)
-    action = torch.stack(actions)
-    heads = world_model.heads(feat[:-1], action)  # reward (Eq. 6) and continue from one head input
-    return feat, action, heads["reward"], heads["cont"]
-
-
-def build_sac_rows(world_model: WorldModel, sac: SAC, cfg: DreamerSACConfig, posterior, batch: SequenceBatch,
-                   timer=None) -> SACRows:
+def build_sac_rows(agent: "DreamerSACAgent", posterior, batch: SequenceBatch, timer=None) -> SACRows:
     """Steps 2-3 of the iteration: the critic targets and the actor states of both sources."""
     import contextlib
 
     timer = timer or (lambda name: contextlib.nullcontext())
+    world_model, sac, cfg = agent.world_model, agent.sac, agent.cfg
     gamma = sac.cfg.gamma
     feat = world_model.feature(posterior).detach()  # (B, T, F); SAC sees stop-gradient latents
     B, T, F = feat.shape
@@ -136,7 +113,8 @@ def build_sac_rows(world_model: WorldModel, sac: SAC, cfg: DreamerSACConfig, pos
                 n_masked = int(keep.numel() - keep.sum())
                 if n_masked:
                     start = start[keep]
-            ifeat, iaction, ireward, icont = imagine(world_model, sac, start, cfg.horizon)
+            roll = agent.imagine(agent.imagination_policy, start, cfg.horizon)
+            ifeat, iaction, ireward, icont = roll.feat, roll.action, roll.reward, roll.cont
             if cfg.td_target == "nstep":
                 # Eq. 19 bootstraps from V(s_H) only: evaluate the soft value there alone (the
                 # other H rows would be H*N unused actor + target-critic passes); NaN marks them unused
@@ -166,53 +144,34 @@ def build_sac_rows(world_model: WorldModel, sac: SAC, cfg: DreamerSACConfig, pos
     )
 
 
-def world_model_step(world_model: WorldModel, replay, batch_size: int, seq_len: int, device, timer):
-    """Steps 1-2 of every world-model agent's iteration: sample B x T real rows, one world-model
-    update; returns (batch, detached posterior states (B, T), metrics). Shared by Dreamer-SAC and
-    the DreamerV3 baseline so both train the world model identically."""
-    with timer("sample"):
-        batch = replay.sample(batch_size, seq_len, device)
-    with timer("world_model"):
-        posterior, metrics = world_model.train_step(batch)
-    return batch, posterior, metrics
-
-
-class DreamerSACAgent(Agent):
+class DreamerSACAgent(WorldModelAgent):
     algo = "dreamer-sac"
 
     def __init__(self, wm_cfg: WorldModelConfig, sac_cfg: SACConfig, cfg: DreamerSACConfig,
                  image_shape, vector_dim: int, action_dim: int, batch_size: int, seq_len: int, device):
-        super().__init__(device)
         cfg.validate()
+        super().__init__(wm_cfg, image_shape, vector_dim, action_dim, batch_size, seq_len, device)
         self.cfg = cfg
-        self.batch_size, self.seq_len = int(batch_size), int(seq_len)
-        self.action_dim = action_dim
-        self.world_model = WorldModel(wm_cfg, tuple(image_shape), vector_dim, action_dim)
         self.sac = SAC(sac_cfg, self.world_model.feature_dim, action_dim)
         self.to(self.device)
         # optimisers were created before .to(); Adam state is lazily created so this is safe
 
-    # ------------------------------------------------------------------ acting
-    @torch.inference_mode()  # (measured a few % faster than no_grad per step; the state only comes back here)
-    def act(self, obs: Mapping[str, np.ndarray], prev_action: np.ndarray, is_first: np.ndarray, state,
-            explore: bool):
-        """Filter the latent state with the posterior and act with the SAC actor on its feature:
-        sampled posterior and action when exploring; posterior mode and tanh(mean) when evaluating,
-        so evaluation is deterministic."""
-        image, vector = obs_to_tensors(obs, self.device)
-        prev = torch.as_tensor(np.asarray(prev_action, dtype=np.float32), device=self.device).reshape(image.shape[0], -1)
-        first = torch.as_tensor(np.asarray(is_first, dtype=np.float32), device=self.device).reshape(image.shape[0])
-        # evaluation filters with the most likely posterior (as the DreamerV3 baseline does)
-        state = self.world_model.obs_step(state, prev, image, vector, first, sample=explore)
-        action = self.sac.act(self.world_model.feature(state), deterministic=not explore)
-        return action.cpu().numpy(), state
+    # ------------------------------------------------------------------ policy
+    def policy_act(self, feat: torch.Tensor, deterministic: bool) -> torch.Tensor:
+        """The SAC actor: a tanh-squashed sample when exploring, tanh(mean) when evaluating (the
+        world model filters with the most likely posterior then, as the DreamerV3 baseline does)."""
+        return self.sac.act(feat, deterministic=deterministic)
+
+    def imagination_policy(self, feat: torch.Tensor):
+        """A sample of the current actor (its log-density is not needed here), for :meth:`imagine`."""
+        action = self.sac.act(feat)
+        return action, action
 
     # ------------------------------------------------------------------ learning
     def update(self, replay) -> Dict[str, float]:
         timer = self.timer
-        batch, posterior, wm_metrics = world_model_step(self.world_model, replay, self.batch_size, self.seq_len,
-                                                        self.device, timer)
-        rows = build_sac_rows(self.world_model, self.sac, self.cfg, posterior, batch, timer)
+        batch, posterior, wm_metrics = self.world_model_step(replay)
+        rows = build_sac_rows(self, posterior, batch, timer)
         sac_metrics = self.sac.update(rows.critic_feat, rows.critic_action, rows.critic_target, rows.actor_feat,
                                       timer=timer, critic_weight=rows.weight, actor_weight=rows.weight)
         metrics = {f"wm/{k}": v for k, v in wm_metrics.items()}

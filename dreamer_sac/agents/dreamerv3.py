@@ -41,23 +41,20 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
-from dataclasses import dataclass
 from typing import Dict, Mapping, Optional, Tuple
 
-import numpy as np
 import torch
 from torch import nn
 
-from dreamer_sac.agents.base import Agent, obs_to_tensors
-from dreamer_sac.agents.dreamer_sac import world_model_step
 from dreamer_sac.agents.baselines_config import DreamerV3Config
 from dreamer_sac.agents.sac import mlp
 from dreamer_sac.agents.targets import ReturnNormalizer, lambda_returns, rollout_weights
+from dreamer_sac.agents.world_model_agent import Rollout, WorldModelAgent
 from dreamer_sac.data import SequenceBatch, start_mask
 from dreamer_sac.utils.guards import NonFiniteError, check_finite
+from dreamer_sac.utils.optim import clip_grad_norm, polyak_update
 from dreamer_sac.world_model.config import WorldModelConfig
 from dreamer_sac.world_model.distributions import make_bins, twohot_cross_entropy, twohot_decode
-from dreamer_sac.world_model.model import WorldModel
 from dreamer_sac.world_model.rssm import RSSMState
 
 Tensor = torch.Tensor
@@ -67,7 +64,6 @@ __all__ = [
     "BoundedNormalActor",
     "TwoHotCritic",
     "Rollout",
-    "imagine",
     "start_mask",
     "continue_weights",
     "actor_loss",
@@ -194,63 +190,22 @@ class TwoHotCritic(nn.Module):
         return self.net(feat)
 
 
-# ============================================================================ imagination
-@dataclass
-class Rollout:
-    """One batch of imagined trajectories (see the module docstring for the indexing).
-
-    ``feat`` (H+1, N, F); ``raw_action`` (unclipped u) / ``action`` (clip(u)) (H, N, A);
-    ``reward`` / ``cont`` (H, N).
-    """
-
-    feat: Tensor
-    raw_action: Tensor
-    action: Tensor
-    reward: Tensor
-    cont: Tensor
-
-
-@torch.no_grad()
-def imagine(world_model: WorldModel, actor: BoundedNormalActor, start: RSSMState, horizon: int) -> Rollout:
-    """Roll the prior ``horizon`` steps from ``start`` (batch (N,)) with actions ``clip(u)``, ``u ~ pi``.
-
-    Runs without gradient; the reward and continue heads are evaluated once over all H*N pairs.
-    """
-    state = start
-    feats = [world_model.feature(state)]
-    raws, actions = [], []
-    for _ in range(horizon):
-        u = actor.sample(feats[-1])
-        a = u.clamp(-1.0, 1.0)
-        state = world_model.imagine_step(state, a)
-        raws.append(u)
-        actions.append(a)
-        feats.append(world_model.feature(state))
-    feat = torch.stack(feats)
-    action = torch.stack(actions)
-    return Rollout(feat, torch.stack(raws), action, world_model.reward(feat[:-1], action),
-                   world_model.cont(feat[:-1], action))
-
-
 # ============================================================================ agent
-class DreamerV3Agent(Agent):
+class DreamerV3Agent(WorldModelAgent):
     """DreamerV3 actor-critic on the shared :class:`WorldModel` (see the module docstring)."""
 
     algo = "dreamerv3"
 
     def __init__(self, wm_cfg: WorldModelConfig, cfg: DreamerV3Config, image_shape, vector_dim: int,
                  action_dim: int, batch_size: int, seq_len: int, device):
-        super().__init__(device)
         cfg.validate()
         if cfg.critic_bins < 2 or cfg.units < 1 or cfg.layers < 0:
             from dreamer_sac.config import ConfigError
 
             raise ConfigError(f"dreamerv3: need critic_bins >= 2, units >= 1, layers >= 0 "
                               f"(got {cfg.critic_bins}, {cfg.units}, {cfg.layers})")
+        super().__init__(wm_cfg, image_shape, vector_dim, action_dim, batch_size, seq_len, device)
         self.cfg = cfg
-        self.batch_size, self.seq_len = int(batch_size), int(seq_len)
-        self.action_dim = int(action_dim)
-        self.world_model = WorldModel(wm_cfg, tuple(image_shape), vector_dim, action_dim)
         F = self.world_model.feature_dim
         self.actor = BoundedNormalActor(F, action_dim, cfg.units, cfg.layers, cfg.min_std, cfg.max_std)
         self.critic = TwoHotCritic(F, cfg.units, cfg.layers, cfg.critic_bins)
@@ -265,22 +220,16 @@ class DreamerV3Agent(Agent):
         self.return_norm.to(self.device)
         # optimisers were created before .to(); Adam state is created lazily so this is safe
 
-    # ------------------------------------------------------------------ acting
-    @torch.no_grad()
-    def act(self, obs: Mapping[str, np.ndarray], prev_action: np.ndarray, is_first: np.ndarray, state,
-            explore: bool):
-        """Filter the latent state with the posterior (``world_model.obs_step``) and act on its feature.
+    # ------------------------------------------------------------------ policy
+    def policy_act(self, feat: Tensor, deterministic: bool) -> Tensor:
+        """The policy mean ``tanh(mu)`` when evaluating, else a clipped sample."""
+        return self.actor.act(feat, deterministic=deterministic)
 
-        ``explore=True``: sampled latent and a clipped policy sample. ``explore=False``: posterior
-        mode and the policy mean, so the same inputs give the same action.
-        """
-        image, vector = obs_to_tensors(obs, self.device)
-        n = image.shape[0]
-        prev = torch.as_tensor(np.asarray(prev_action, dtype=np.float32), device=self.device).reshape(n, -1)
-        first = torch.as_tensor(np.asarray(is_first, dtype=np.float32), device=self.device).reshape(n)
-        state = self.world_model.obs_step(state, prev, image, vector, first, sample=explore)
-        action = self.actor.act(self.world_model.feature(state), deterministic=not explore)
-        return action.cpu().numpy(), state
+    def imagination_policy(self, feat: Tensor) -> Tuple[Tensor, Tensor]:
+        """``(clip(u, -1, 1), u)`` with ``u ~ pi(. | s)``: the world model is stepped with the
+        clipped action, the REINFORCE log-probability is that of the raw sample."""
+        u = self.actor.sample(feat)
+        return u.clamp(-1.0, 1.0), u
 
     # ------------------------------------------------------------------ learning
     def value(self, feat: Tensor, slow: bool = False) -> Tensor:
@@ -289,15 +238,12 @@ class DreamerV3Agent(Agent):
         net = self.slow_critic if slow else self.critic
         return twohot_decode(net(feat), self.critic_bins, self.world_model.cfg.twohot_decode)
 
-    @torch.no_grad()
     def update_slow_critic(self) -> None:
         """``slow <- slow + fraction * (critic - slow)`` for every slow-critic tensor (DreamerV3: 0.02)."""
-        torch._foreach_lerp_(list(self.slow_critic.parameters()), list(self.critic.parameters()),
-                             self.cfg.slow_critic_fraction)
+        polyak_update(self.slow_critic, self.critic, self.cfg.slow_critic_fraction)
 
     def _clip(self, params) -> Tensor:
-        limit = self.cfg.grad_clip if self.cfg.grad_clip > 0 else float("inf")
-        return torch.nn.utils.clip_grad_norm_(list(params), limit)
+        return clip_grad_norm(params, self.cfg.grad_clip)  # <= 0: measured, not clipped
 
     def train_actor_critic(self, posterior: RSSMState, batch: Optional[SequenceBatch] = None,
                            timer=None) -> Dict[str, Tensor]:
@@ -310,7 +256,7 @@ class DreamerV3Agent(Agent):
         cfg = self.cfg
         with timer("imagination"):
             start = posterior.detach().flatten()
-            roll = imagine(self.world_model, self.actor, start, cfg.horizon)
+            roll = self.imagine(self.imagination_policy, start, cfg.horizon)
             with torch.no_grad():
                 values = self.value(roll.feat)  # (H+1, N), online critic
                 returns = lambda_returns(roll.reward, roll.cont, values, cfg.gamma, cfg.lam)  # (H, N)
@@ -358,8 +304,7 @@ class DreamerV3Agent(Agent):
 
     def update(self, replay) -> Dict[str, float]:
         timer = self.timer
-        batch, posterior, wm_metrics = world_model_step(self.world_model, replay, self.batch_size, self.seq_len,
-                                                        self.device, timer)
+        batch, posterior, wm_metrics = self.world_model_step(replay)
         ac = self.train_actor_critic(posterior, batch, timer)
         metrics = {f"wm/{k}": v for k, v in wm_metrics.items()}
         keys = list(ac)

@@ -1,9 +1,9 @@
 """The observation encoder shared by the model-free baselines (SAC, PPO).
 
-It is built from exactly the classes and config fields the world model uses for its own encoder
-(:class:`~dreamer_sac.world_model.networks.ImageEncoder` on the preprocessed image and
-:class:`~dreamer_sac.world_model.networks.VectorEncoder` on the vector, see
-``WorldModel.__init__`` / ``WorldModel.encode``), so at any config the four algorithms see the
+It is built and applied by the same two functions as the world model's own encoder
+(:func:`~dreamer_sac.world_model.networks.build_observation_encoders` and
+:func:`~dreamer_sac.world_model.networks.encode_observation`, used by ``WorldModel.__init__`` /
+``WorldModel.encode``), so at any config the four algorithms see the
 observation through the same architecture with the same parameter count (paper Sec. 4.2, "same
 network capacity"; checked by ``tests/test_capacity.py``)::
 
@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from dreamer_sac.world_model.config import WorldModelConfig
-from dreamer_sac.world_model.networks import ImageEncoder, VectorEncoder, preprocess_image
+from dreamer_sac.world_model.networks import build_observation_encoders, encode_observation
 
 __all__ = ["ObservationEncoder"]
 
@@ -35,15 +35,12 @@ class ObservationEncoder(nn.Module):
         wm_cfg.validate()
         self.image_shape = tuple(int(v) for v in image_shape)
         self.vector_dim = int(vector_dim)
-        # the same constructor calls as WorldModel.__init__
-        self.image_encoder = ImageEncoder(self.image_shape, wm_cfg.cnn_depth, wm_cfg.cnn_kernel)
-        self.vector_encoder = VectorEncoder(self.vector_dim, wm_cfg.mlp_units, wm_cfg.mlp_layers)
+        # the same constructor as WorldModel.__init__
+        self.image_encoder, self.vector_encoder = build_observation_encoders(wm_cfg, self.image_shape, self.vector_dim)
         self.embed_dim = self.image_encoder.out_dim + self.vector_encoder.out_dim
 
     def forward(self, image: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
         assert tuple(image.shape[-3:]) == self.image_shape, f"image {tuple(image.shape)} vs (..., {self.image_shape})"
         assert vector.shape[-1] == self.vector_dim, f"vector {tuple(vector.shape)} vs (..., {self.vector_dim})"
-        dev = next(self.parameters()).device
-        img = preprocess_image(image.to(dev, non_blocking=True))
-        vec = vector.to(dev, torch.float32)
-        return torch.cat([self.image_encoder(img), self.vector_encoder(vec)], dim=-1)
+        return encode_observation(self.image_encoder, self.vector_encoder, image, vector,
+                                  next(self.parameters()).device)

@@ -32,6 +32,7 @@ from dreamer_sac.agents.config import SACConfig
 from dreamer_sac.agents.encoder import ObservationEncoder
 from dreamer_sac.agents.sac import SAC
 from dreamer_sac.data import SequenceBatch
+from dreamer_sac.utils.optim import polyak_update
 from dreamer_sac.world_model.config import WorldModelConfig
 
 __all__ = ["ModelFreeSACAgent"]
@@ -107,10 +108,7 @@ class ModelFreeSACAgent(Agent):
         """``enc_bar <- enc_bar + tau_enc (enc - enc_bar)`` for every tensor (buffers copied)."""
         if self.target_encoder is None:
             return
-        torch._foreach_lerp_(list(self.target_encoder.parameters()), list(self.encoder.parameters()),
-                             self.cfg.encoder_tau)
-        for bt, bs in zip(self.target_encoder.buffers(), self.encoder.buffers()):
-            bt.copy_(bs)
+        polyak_update(self.target_encoder, self.encoder, self.cfg.encoder_tau)
 
     def optimizers(self) -> Dict[str, torch.optim.Optimizer]:
         return {"actor": self.sac.actor_opt, "critic": self.sac.critic_opt, "alpha": self.sac.alpha_opt}

@@ -50,6 +50,7 @@ from dreamer_sac.agents.encoder import ObservationEncoder
 from dreamer_sac.agents.sac import mlp
 from dreamer_sac.agents.targets import gae
 from dreamer_sac.utils.guards import check_finite
+from dreamer_sac.utils.optim import clip_grad_norm
 from dreamer_sac.world_model.config import WorldModelConfig
 
 Tensor = torch.Tensor
@@ -300,7 +301,7 @@ class PPOAgent(Agent):
                     loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy
                     self.optimizer.zero_grad(set_to_none=True)
                     loss.backward()
-                    grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+                    grad_norm = clip_grad_norm(params, cfg.max_grad_norm)
                     check_finite({"ppo/loss": loss, "ppo/grad_norm": grad_norm})
                     self.optimizer.step()
                     sums += torch.stack([policy_loss.detach(), value_loss.detach(), entropy.detach(), approx_kl,

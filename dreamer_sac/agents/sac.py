@@ -19,6 +19,8 @@ from torch import nn
 import contextlib
 
 from dreamer_sac.utils.guards import check_finite
+from dreamer_sac.utils.optim import clip_grad_norm, polyak_update
+from dreamer_sac.world_model.networks import hidden_layers
 
 from .config import SACConfig
 from .targets import one_step_target
@@ -32,13 +34,12 @@ __all__ = ["mlp", "Actor", "TwinCritic", "SAC", "tanh_log_det"]
 
 
 def mlp(in_dim: int, out_dim: int, units: int, layers: int) -> nn.Sequential:
-    """(Linear -> LayerNorm -> SiLU) x layers, then a Linear output layer (paper: 2 x 256, LN, SiLU)."""
-    mods: List[nn.Module] = []
-    d = in_dim
-    for _ in range(layers):
-        mods += [nn.Linear(d, units), nn.LayerNorm(units), nn.SiLU()]
-        d = units
-    mods.append(nn.Linear(d, out_dim))
+    """(Linear -> LayerNorm -> SiLU) x layers, then a Linear output layer (paper: 2 x 256, LN, SiLU):
+    the actor-critic MLP of SAC, DreamerV3 and PPO. The body is the world model's
+    :func:`~dreamer_sac.world_model.networks.hidden_layers` with biases; the flat ``nn.Sequential``
+    layout (``0.weight, 0.bias, ...``) is kept for checkpoints and ``TwinCritic._q_split``."""
+    mods: List[nn.Module] = hidden_layers(in_dim, units, layers, bias=True)
+    mods.append(nn.Linear(units if layers > 0 else in_dim, out_dim))
     return nn.Sequential(*mods)
 
 
@@ -187,12 +188,7 @@ class SAC(nn.Module):
 
     # ------------------------------------------------------------------ training
     def _clip(self, params: List[Tensor]) -> Tensor:
-        if self.cfg.grad_clip > 0:
-            return torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
-        grads = [p.grad for p in params if p.grad is not None]
-        if not grads:
-            return torch.zeros((), device=self.log_alpha.device)
-        return torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+        return clip_grad_norm(params, self.cfg.grad_clip)  # grad_clip <= 0: the norm only
 
     def update(self, critic_feat: Tensor, critic_action: Tensor, critic_target: Tensor, actor_feat: Tensor,
                timer=None, critic_weight: Optional[Tensor] = None, actor_weight: Optional[Tensor] = None) -> Dict[str, float]:
@@ -280,12 +276,7 @@ class SAC(nn.Module):
     @torch.no_grad()
     def polyak_update(self, tau: float | None = None) -> None:
         """``theta_bar <- (1 - tau) theta_bar + tau theta`` for every target-critic tensor."""
-        tau = self.cfg.tau if tau is None else tau
-        tgt = list(self.critic_target.parameters())
-        src = list(self.critic.parameters())
-        torch._foreach_lerp_(tgt, src, tau)
-        for bt, bs in zip(self.critic_target.buffers(), self.critic.buffers()):
-            bt.copy_(bs)
+        polyak_update(self.critic_target, self.critic, self.cfg.tau if tau is None else tau)
 
     # ------------------------------------------------------------------ checkpointing
     def optimizers_state_dict(self) -> Dict[str, dict]:

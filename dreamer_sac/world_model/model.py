@@ -15,10 +15,12 @@ import torch.nn.functional as F
 
 from ..data import SequenceBatch
 from ..utils.guards import check_finite
+from ..utils.optim import clip_grad_norm
 from ..utils.precision import autocast
 from .config import GRAD_HEAD_GROUPS, WorldModelConfig
 from .distributions import make_bins, symexp, symlog, twohot_cross_entropy, twohot_decode
-from .networks import MLP, ImageDecoder, ImageEncoder, VectorDecoder, VectorEncoder, preprocess_image
+from .networks import (MLP, ImageDecoder, VectorDecoder, build_observation_encoders, encode_observation,
+                       preprocess_image)
 from .rssm import RSSM, RSSMState
 
 __all__ = ["WorldModel", "HEAD_GROUP_MODULES"]
@@ -68,8 +70,7 @@ class WorldModel(nn.Module):
         self.vector_dim, self.action_dim = int(vector_dim), int(action_dim)
         U, L = cfg.mlp_units, cfg.mlp_layers
         # encoders (Sec. 3.1): e_t = concat(CNN(I_t), MLP(symlog v_t))
-        self.image_encoder = ImageEncoder(self.image_shape, cfg.cnn_depth, cfg.cnn_kernel)
-        self.vector_encoder = VectorEncoder(self.vector_dim, U, L)
+        self.image_encoder, self.vector_encoder = build_observation_encoders(cfg, self.image_shape, self.vector_dim)
         self.embed_dim = self.image_encoder.out_dim + self.vector_encoder.out_dim
         # latent dynamics (Sec. 3.2)
         self.rssm = RSSM(cfg, self.embed_dim, self.action_dim)
@@ -127,9 +128,7 @@ class WorldModel(nn.Module):
 
     def encode(self, image: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
         """uint8 image (..., C, H, W) and vector (..., V) -> embedding (..., embed_dim)."""
-        dev = self.device
-        img = preprocess_image(image.to(dev, non_blocking=True))
-        return torch.cat([self.image_encoder(img), self.vector_encoder(vector.to(dev, torch.float32))], -1)
+        return encode_observation(self.image_encoder, self.vector_encoder, image, vector, self.device)
 
     # Time alignment of a (B, T) segment (see dreamer_sac/data.py), row t:
     #
@@ -313,9 +312,8 @@ class WorldModel(nn.Module):
         with autocast(self.precision, self.device):
             losses, post, mt = self._loss(batch)
         losses["total"].backward()
-        max_norm = self.cfg.grad_clip if self.cfg.grad_clip > 0 else float("inf")
         params = [p for g in self.optimizer.param_groups for p in g["params"]]
-        mt["grad_norm"] = torch.nn.utils.clip_grad_norm_(params, max_norm)
+        mt["grad_norm"] = clip_grad_norm(params, self.cfg.grad_clip)  # <= 0: measured, not clipped
         # NaN guard (issue 7): name the offending loss and leave the parameters untouched
         check_finite({**{f"world_model/{k}": v for k, v in losses.items()}, "world_model/grad_norm": mt["grad_norm"]})
         self.optimizer.step()

@@ -17,8 +17,8 @@ import torch.nn as nn
 
 from .distributions import symlog
 
-__all__ = ["MLP", "ChannelLayerNorm", "ImageEncoder", "ImageDecoder", "VectorEncoder", "VectorDecoder",
-           "preprocess_image", "conv_out_size"]
+__all__ = ["MLP", "hidden_layers", "ChannelLayerNorm", "ImageEncoder", "ImageDecoder", "VectorEncoder",
+           "VectorDecoder", "build_observation_encoders", "encode_observation", "preprocess_image", "conv_out_size"]
 
 
 def preprocess_image(image: torch.Tensor) -> torch.Tensor:
@@ -28,8 +28,24 @@ def preprocess_image(image: torch.Tensor) -> torch.Tensor:
     return image.float().div_(255.0).sub_(0.5)
 
 
+def hidden_layers(in_dim: int, units: int, layers: int, bias: bool) -> List[nn.Module]:
+    """The one MLP body of the package: ``layers`` x [Linear -> LayerNorm -> SiLU] (paper "Model
+    Configurations"; DreamerV3). ``bias`` selects the Linear's bias: False in the world model
+    (:class:`MLP`, DreamerV3's bias-free layers before a LayerNorm), True in the actor-critics
+    (``agents.sac.mlp``). Two wrappers keep their parameter layouts (and so old checkpoints and the
+    random-number order of initialisation): :class:`MLP` (``hidden.*`` / ``out.*``, bias-free,
+    float32 output) and ``agents.sac.mlp`` (a flat ``nn.Sequential`` ``0.*, 1.*, ...`` with biases,
+    whose first Linear ``TwinCritic._q_split`` reads)."""
+    mods: List[nn.Module] = []
+    d = in_dim
+    for _ in range(layers):
+        mods += [nn.Linear(d, units, bias=bias), nn.LayerNorm(units), nn.SiLU()]
+        d = units
+    return mods
+
+
 class MLP(nn.Module):
-    """``layers`` x [Linear(no bias) -> LayerNorm -> SiLU], then an optional output Linear.
+    """``layers`` x [Linear(no bias) -> LayerNorm -> SiLU] (:func:`hidden_layers`), then an optional output Linear.
 
     ``out_init='zero'`` zero-initialises the output layer (DreamerV3 does this for the reward
     and critic heads so that early predictions are 0).
@@ -37,12 +53,8 @@ class MLP(nn.Module):
 
     def __init__(self, in_dim: int, out_dim: Optional[int], units: int, layers: int, out_init: str = "default"):
         super().__init__()
-        mods: List[nn.Module] = []
-        d = in_dim
-        for _ in range(layers):
-            mods += [nn.Linear(d, units, bias=False), nn.LayerNorm(units), nn.SiLU()]
-            d = units
-        self.hidden = nn.Sequential(*mods)
+        self.hidden = nn.Sequential(*hidden_layers(in_dim, units, layers, bias=False))
+        d = units if layers > 0 else in_dim
         self.out: Optional[nn.Linear] = None
         if out_dim is not None:
             self.out = nn.Linear(d, out_dim)
@@ -213,3 +225,19 @@ class VectorDecoder(nn.Module):
 
     def forward(self, feature: torch.Tensor) -> torch.Tensor:
         return self.mlp(feature)
+
+
+def build_observation_encoders(cfg, image_shape: Sequence[int], vector_dim: int) -> Tuple[ImageEncoder, VectorEncoder]:
+    """The observation encoder of paper Sec. 3.1 from a :class:`WorldModelConfig`: the CNN on the
+    image and the MLP on symlog(vector). The one constructor for the world model and for the
+    model-free baselines' ``ObservationEncoder`` (same architecture at every config)."""
+    return (ImageEncoder(tuple(int(v) for v in image_shape), cfg.cnn_depth, cfg.cnn_kernel),
+            VectorEncoder(int(vector_dim), cfg.mlp_units, cfg.mlp_layers))
+
+
+def encode_observation(image_encoder: ImageEncoder, vector_encoder: VectorEncoder, image: torch.Tensor,
+                       vector: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """``e = concat(CNN(image / 255 - 0.5), MLP(symlog(vector)))`` (paper Sec. 3.1) for uint8
+    ``image`` (..., C, H, W) and ``vector`` (..., V), moved to ``device``."""
+    img = preprocess_image(image.to(device, non_blocking=True))
+    return torch.cat([image_encoder(img), vector_encoder(vector.to(device, torch.float32))], -1)

@@ -43,7 +43,8 @@ def filled_replay(rows=200, seed=0) -> SequenceReplay:
 def test_real_transitions_pick_valid_rows_and_next_states():
     batch = random_sequence_batch(B, T, IMAGE, 125, 2, seed=1)
     feat = torch.arange(B * T, dtype=torch.float32).reshape(B, T, 1)
-    s, a, r, c, s_next = real_transitions(feat, batch)
+    real = real_transitions(feat, batch)
+    s, a, r, c, s_next = real.state, real.action, real.reward, real.cont, real.next_state
     valid = (batch.is_last[:, :-1] == 0) & (batch.is_first[:, 1:] == 0)
     assert s.shape[0] == int(valid.sum())
     torch.testing.assert_close(s_next.squeeze(-1), s.squeeze(-1) + 1)  # s_{t+1} is the next row

@@ -68,10 +68,10 @@ def test_encoder_trained_by_critic_not_by_actor(monkeypatch):
     seen = {}
     orig_update, orig_actor = agent.sac.update, agent.sac.update_actor
 
-    def spy_update(critic_feat, critic_action, critic_target, actor_feat, timer=None):
-        seen["critic_feat_grad"] = critic_feat.requires_grad
-        seen["actor_feat_grad"] = actor_feat.requires_grad
-        return orig_update(critic_feat, critic_action, critic_target, actor_feat, timer=timer)
+    def spy_update(rows, **kwargs):
+        seen["critic_feat_grad"] = rows.critic_feat.requires_grad
+        seen["actor_feat_grad"] = rows.actor_feat.requires_grad
+        return orig_update(rows, **kwargs)
 
     def spy_actor(actor_feat, weight=None):
         # the critic step has already moved the encoder; the actor step must not touch it
@@ -113,9 +113,9 @@ def _capture(monkeypatch, agent, replay):
         got["batch"] = orig_sample(batch_size, device)
         return got["batch"]
 
-    def update(critic_feat, critic_action, critic_target, actor_feat, timer=None):
-        got["target"], got["action"] = critic_target.detach().clone(), critic_action.detach().clone()
-        return orig_update(critic_feat, critic_action, critic_target, actor_feat, timer=timer)
+    def update(rows, **kwargs):
+        got["target"], got["action"] = rows.critic_target.detach().clone(), rows.critic_action.detach().clone()
+        return orig_update(rows, **kwargs)
 
     monkeypatch.setattr(replay, "sample_transitions", sample)
     monkeypatch.setattr(agent.sac, "update", update)

@@ -10,7 +10,7 @@ from torch import nn
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
 from dreamer_sac.agents.config import DreamerSACConfig, SACConfig
-from dreamer_sac.agents.sac import SAC, Actor, TwinCritic
+from dreamer_sac.agents.sac import SAC, Actor, SACRows, TwinCritic
 
 F_DIM, A_DIM = 6, 2
 
@@ -114,7 +114,7 @@ def test_update_polyak_uses_post_step_online_weights():
     sac = SAC(small_cfg(tau=0.1), F_DIM, A_DIM)
     before = [p.detach().clone() for p in sac.critic_target.parameters()]
     feat, action, target = batch()
-    sac.update(feat, action, target, feat)
+    sac.update(SACRows(feat, action, target, feat))
     for p0, pt, po in zip(before, sac.critic_target.parameters(), sac.critic.parameters()):
         torch.testing.assert_close(pt, p0 + 0.1 * (po.detach() - p0))
     w0, wo, wt = before[0][0, 0].item(), sac.critic.q1[0].weight[0, 0].item(), sac.critic_target.q1[0].weight[0, 0].item()
@@ -131,7 +131,7 @@ def test_alpha_moves_toward_target_entropy(target_entropy, direction):
     feat, action, target = batch()
     alphas = [sac.alpha.item()]
     for _ in range(5):
-        m = sac.update(feat, action, target, feat)
+        m = sac.update(SACRows(feat, action, target, feat))
         assert m["entropy"] < 10 and m["entropy"] > -10
         alphas.append(sac.alpha.item())
     steps = [b - a for a, b in zip(alphas, alphas[1:])]
@@ -149,7 +149,7 @@ def test_critic_fits_fixed_target():
     sac = SAC(small_cfg(critic_lr=3e-3, units=32), F_DIM, A_DIM)
     feat, action, _ = batch(64)
     target = feat[:, 0] * 2.0 + action[:, 1]
-    losses = [sac.update(feat, action, target, feat)["critic_loss"] for _ in range(100)]
+    losses = [sac.update(SACRows(feat, action, target, feat))["critic_loss"] for _ in range(100)]
     assert losses[-1] < 0.05 * losses[0], (losses[0], losses[-1])
 
 
@@ -205,7 +205,7 @@ def test_extra_critic_params_trained_by_critic_loss_only():
     actor_w0 = [p.detach().clone() for p in sac.actor.parameters()]
 
     feat = enc(x)
-    m = sac.update(feat, action, target, actor_feat=feat)  # actor gets the SAME non-detached tensor
+    m = sac.update(SACRows(feat, action, target, actor_feat=feat))  # actor gets the SAME non-detached tensor
     assert m["critic_loss"] == pytest.approx(loss.item(), rel=1e-6)
     got = [p.grad for p in list(enc.parameters()) + critic_params]
     for g, e in zip(got, g_all):
@@ -228,7 +228,7 @@ def test_actor_loss_does_not_change_critic_weights():
     l.backward()
     torch.nn.utils.clip_grad_norm_(ref.parameters(), sac.cfg.grad_clip)
     opt.step()
-    sac.update(feat, action, target, feat)
+    sac.update(SACRows(feat, action, target, feat))
     for p, r in zip(sac.critic.parameters(), ref.parameters()):
         torch.testing.assert_close(p, r)
 
@@ -269,7 +269,7 @@ def test_act_inference_mode_and_td_target():
     assert a.shape == (8, A_DIM) and ad.shape == (2, 4, A_DIM) and a.abs().max() <= 1
     torch.testing.assert_close(y, torch.ones(8))  # c = 0 -> y = r
     # inference-mode targets are accepted by update
-    m = sac.update(feat, action, y, feat)
+    m = sac.update(SACRows(feat, action, y, feat))
     assert set(m) >= {"critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean", "q_std", "target_mean"}
     assert all(isinstance(v, float) and math.isfinite(v) for v in m.values())
     assert m["target_mean"] == pytest.approx(1.0)
@@ -279,24 +279,24 @@ def test_update_shape_asserts():
     sac = SAC(small_cfg(), F_DIM, A_DIM)
     feat, action, target = batch(8)
     with pytest.raises(AssertionError, match="critic_target"):
-        sac.update(feat, action, target[:, None], feat)
+        sac.update(SACRows(feat, action, target[:, None], feat))
     with pytest.raises(AssertionError, match="critic_action"):
-        sac.update(feat, action[:, :1], target, feat)
+        sac.update(SACRows(feat, action[:, :1], target, feat))
     with pytest.raises(AssertionError, match="actor_feat"):
-        sac.update(feat, action, target, feat[:, :3])
+        sac.update(SACRows(feat, action, target, feat[:, :3]))
 
 
 def test_optimizer_state_roundtrip():
     sac = SAC(small_cfg(), F_DIM, A_DIM)
     feat, action, target = batch(8)
-    sac.update(feat, action, target, feat)
+    sac.update(SACRows(feat, action, target, feat))
     other = SAC(small_cfg(), F_DIM, A_DIM)
     other.load_state_dict(sac.state_dict())
     other.load_optimizers_state_dict(sac.optimizers_state_dict())
     torch.manual_seed(3)
-    m1 = sac.update(feat, action, target, feat)
+    m1 = sac.update(SACRows(feat, action, target, feat))
     torch.manual_seed(3)
-    m2 = other.update(feat, action, target, feat)
+    m2 = other.update(SACRows(feat, action, target, feat))
     assert m1 == pytest.approx(m2)
 
 
@@ -304,7 +304,7 @@ def test_optimizer_state_roundtrip():
 def test_cuda_smoke():
     sac = SAC(small_cfg(), F_DIM, A_DIM).cuda()
     feat, action, target = (t.cuda() for t in batch(8))
-    m = sac.update(feat, action, target, feat)
+    m = sac.update(SACRows(feat, action, target, feat))
     assert math.isfinite(m["critic_loss"])
 
 

@@ -40,12 +40,12 @@ Imagined rollout of length H from start s_0 = sg(posterior(b, t))::
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Optional, Tuple
+from typing import Dict
 
 import torch
 
 from dreamer_sac.agents.config import DreamerSACConfig, SACConfig
-from dreamer_sac.agents.sac import SAC
+from dreamer_sac.agents.sac import SAC, SACRows  # SACRows: re-exported (it lived here)
 from dreamer_sac.agents.targets import (imagined_nstep_targets, imagined_onestep_targets, one_step_target,
                                         rollout_weights)
 from dreamer_sac.agents.world_model_agent import WorldModelAgent
@@ -53,23 +53,20 @@ from dreamer_sac.data import SequenceBatch, start_mask
 from dreamer_sac.world_model.config import WorldModelConfig
 
 
-@dataclass
-class SACRows:
-    """The union fed to one SAC update. ``n_real`` + ``n_imagined`` = rows of ``critic_feat``."""
+@dataclass(frozen=True)
+class RealTransitions:
+    """The real transitions of a (B, T) batch, each flattened to (N, .) over the valid rows:
+    ``state`` s_t (N, F), ``action`` a_t (N, A), ``reward`` r_t (N,), ``cont`` c_t = 1 - terminated_t
+    (N,), ``next_state`` s_{t+1} (N, F)."""
 
-    critic_feat: torch.Tensor
-    critic_action: torch.Tensor
-    critic_target: torch.Tensor
-    actor_feat: torch.Tensor
-    n_real: int
-    n_imagined: int
-    imagined_reward: Optional[torch.Tensor] = None  # (H, N) for metrics
-    imagined_cont: Optional[torch.Tensor] = None
-    weight: Optional[torch.Tensor] = None  # per critic/actor row; None = 1 (the paper)
-    n_starts_masked: int = 0  # posterior states not used as rollout starts (terminal observations)
+    state: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    cont: torch.Tensor
+    next_state: torch.Tensor
 
 
-def real_transitions(feat: torch.Tensor, batch: SequenceBatch) -> Tuple[torch.Tensor, ...]:
+def real_transitions(feat: torch.Tensor, batch: SequenceBatch) -> RealTransitions:
     """Rows t = 0..T-2 with a transition: (s_t, a_t, r_t, c_t, s_{t+1}), each flattened to (N, .).
 
     Row t counts when it is not a final-observation row and row t+1 does not start a new episode
@@ -81,7 +78,7 @@ def real_transitions(feat: torch.Tensor, batch: SequenceBatch) -> Tuple[torch.Te
     a = batch.action[:, :-1].to(feat.device)[valid]
     r = batch.reward[:, :-1].to(feat.device)[valid]
     c = batch.cont[:, :-1].to(feat.device)[valid]
-    return s, a, r, c, s_next
+    return RealTransitions(state=s, action=a, reward=r, cont=c, next_state=s_next)
 
 
 def build_sac_rows(agent: "DreamerSACAgent", posterior, batch: SequenceBatch, timer=None) -> SACRows:
@@ -98,12 +95,12 @@ def build_sac_rows(agent: "DreamerSACAgent", posterior, batch: SequenceBatch, ti
     imag_reward = imag_cont = weight = None
     if cfg.use_real:
         with timer("real_targets"):
-            s, a, r, c, s_next = real_transitions(feat, batch)
-            y = one_step_target(r, c, sac.soft_value(s_next), gamma)  # Eq. 18
-        parts_feat.append(s)
-        parts_action.append(a)
+            real = real_transitions(feat, batch)
+            y = one_step_target(real.reward, real.cont, sac.soft_value(real.next_state), gamma)  # Eq. 18
+        parts_feat.append(real.state)
+        parts_action.append(real.action)
         parts_target.append(y)
-        n_real = s.shape[0]
+        n_real = real.state.shape[0]
     if cfg.horizon > 0:
         with timer("imagination"):
             start = posterior.detach().flatten() if hasattr(posterior, "flatten") else posterior
@@ -172,8 +169,7 @@ class DreamerSACAgent(WorldModelAgent):
         timer = self.timer
         batch, posterior, wm_metrics = self.world_model_step(replay)
         rows = build_sac_rows(self, posterior, batch, timer)
-        sac_metrics = self.sac.update(rows.critic_feat, rows.critic_action, rows.critic_target, rows.actor_feat,
-                                      timer=timer, critic_weight=rows.weight, actor_weight=rows.weight)
+        sac_metrics = self.sac.update(rows, timer=timer)
         metrics = {f"wm/{k}": v for k, v in wm_metrics.items()}
         metrics.update({f"sac/{k}": v for k, v in sac_metrics.items()})
         metrics["sac/real_rows"] = float(rows.n_real)

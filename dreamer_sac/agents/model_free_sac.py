@@ -11,7 +11,7 @@ every update, tau_enc = 0.05). One iteration (:meth:`ModelFreeSACAgent.update`):
     s        = enc(o_t)                            with gradient (critic -> encoder)
     s'       = enc_bar(o_{t+1})                    no gradient (online enc when sac_baseline.target_encoder=False)
     y        = r_t + gamma (1 - term_t) V(s')      Eq. 18, V = min_i Qbar_i(s', a') - alpha log pi(a'|s'), a' ~ pi
-    SAC.update(critic_feat=s, critic_action=a_t, critic_target=y, actor_feat=sg(s))
+    SAC.update(SACRows(critic_feat=s, critic_action=a_t, critic_target=y, actor_feat=sg(s)))
     enc_bar  <- lerp(enc_bar, enc, tau_enc)
 
 A truncated transition keeps ``term_t = 0`` and bootstraps from ``o_{t+1}`` (the env's final
@@ -30,7 +30,7 @@ from dreamer_sac.agents.base import Agent, obs_to_tensors
 from dreamer_sac.agents.baselines_config import ModelFreeSACConfig
 from dreamer_sac.agents.config import SACConfig
 from dreamer_sac.agents.encoder import ObservationEncoder
-from dreamer_sac.agents.sac import SAC
+from dreamer_sac.agents.sac import SAC, SACRows
 from dreamer_sac.data import SequenceBatch
 from dreamer_sac.utils.optim import polyak_update
 from dreamer_sac.world_model.config import WorldModelConfig
@@ -97,7 +97,8 @@ class ModelFreeSACAgent(Agent):
         with timer("sample"):
             batch = replay.sample_transitions(self.cfg.batch_size, self.device)
         s, a, y = self.critic_rows(batch, timer)
-        metrics = self.sac.update(critic_feat=s, critic_action=a, critic_target=y, actor_feat=s.detach(), timer=timer)
+        rows = SACRows(critic_feat=s, critic_action=a, critic_target=y, actor_feat=s.detach(), n_real=s.shape[0])
+        metrics = self.sac.update(rows, timer=timer)
         self.polyak_target_encoder()
         out = {f"sac/{k}": v for k, v in metrics.items()}
         out.update({f"time/{k[5:]}": v for k, v in timer.pop().items()})

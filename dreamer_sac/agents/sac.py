@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import math
+from dataclasses import dataclass
 from typing import Dict, Iterable, List, Optional, Tuple
 
 import torch
@@ -30,7 +31,31 @@ Tensor = torch.Tensor
 _LOG2 = math.log(2.0)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
-__all__ = ["mlp", "Actor", "TwinCritic", "SAC", "tanh_log_det"]
+__all__ = ["mlp", "Actor", "TwinCritic", "SAC", "SACRows", "tanh_log_det"]
+
+
+@dataclass
+class SACRows:
+    """The rows of one SAC update (:meth:`SAC.update`).
+
+    ``critic_feat`` (B, F) / ``critic_action`` (B, A) / ``critic_target`` (B,): the critic rows
+    (features may carry gradient into ``extra_critic_params``; targets are constants);
+    ``actor_feat`` (M, F): the states of the actor and temperature losses (detached by the update);
+    ``weight``: optional per-row loss weight of the critic rows and of the actor states (then M = B;
+    None = 1, the paper). The remaining fields describe where the rows came from, for metrics:
+    ``n_real`` + ``n_imagined`` = B for Dreamer-SAC (real transitions first, then imagined ones).
+    """
+
+    critic_feat: Tensor
+    critic_action: Tensor
+    critic_target: Tensor
+    actor_feat: Tensor
+    n_real: int = 0
+    n_imagined: int = 0
+    imagined_reward: Optional[Tensor] = None  # (H, N) for metrics
+    imagined_cont: Optional[Tensor] = None
+    weight: Optional[Tensor] = None  # per critic/actor row; None = 1 (the paper)
+    n_starts_masked: int = 0  # posterior states not used as rollout starts (terminal observations)
 
 
 def mlp(in_dim: int, out_dim: int, units: int, layers: int) -> nn.Sequential:
@@ -190,22 +215,20 @@ class SAC(nn.Module):
     def _clip(self, params: List[Tensor]) -> Tensor:
         return clip_grad_norm(params, self.cfg.grad_clip)  # grad_clip <= 0: the norm only
 
-    def update(self, critic_feat: Tensor, critic_action: Tensor, critic_target: Tensor, actor_feat: Tensor,
-               timer=None, critic_weight: Optional[Tensor] = None, actor_weight: Optional[Tensor] = None) -> Dict[str, float]:
-        """One SAC step (Algorithm 1, lines "Update critics" .. "Soft-update target critics").
+    def update(self, rows: SACRows, timer=None) -> Dict[str, float]:
+        """One SAC step (Algorithm 1, lines "Update critics" .. "Soft-update target critics") on
+        ``rows`` (:class:`SACRows`): critic regression of ``critic_feat``/``critic_action`` on
+        ``critic_target`` (Eq. 18 / 19 targets, real and imagined rows concatenated), actor and
+        temperature losses on ``actor_feat``, both weighted by ``rows.weight`` (e.g. the
+        probability that an imagined row is reached; None = 1).
 
-        Args:
-            critic_feat: (B, F) features of all critic rows (real and imagined concatenated; may
-                carry gradient into ``extra_critic_params``).
-            critic_action: (B, A) actions taken in those rows.
-            critic_target: (B,) targets y (Eq. 18 / 19), treated as constants.
-            actor_feat: (M, F) states for the actor and alpha losses (detached here).
-            critic_weight, actor_weight: optional (B,) / (M,) per-row loss weights, treated as
-                constants (e.g. the probability that an imagined row is reached); None = 1.
         Returns:
             floats: critic_loss, actor_loss, alpha_loss, alpha (before the alpha step), entropy,
             q_mean, q_std, target_mean, critic_grad_norm, actor_grad_norm (pre-clip norms).
         """
+        critic_feat, critic_action, critic_target, actor_feat = (rows.critic_feat, rows.critic_action,
+                                                                 rows.critic_target, rows.actor_feat)
+        critic_weight = actor_weight = rows.weight
         B = critic_feat.shape[0]
         assert critic_feat.dim() == 2 and critic_feat.shape[1] == self.feature_dim, (
             f"critic_feat must be (B, {self.feature_dim}), got {tuple(critic_feat.shape)}")

@@ -1,7 +1,7 @@
 """Iteration benchmark (issue 8): one Dreamer-SAC training iteration, against SheepRL's DreamerV3 update.
 
 One iteration = ``DreamerSACAgent.update(replay)``: sample, world-model step, imagination from all
-B*T posterior states, critic step, actor + alpha step (split with the agent's own timer). The
+B*T posterior states, critic step, actor + alpha step (split with the package's phase timer, dreamer_sac.utils.timing). The
 replay holds random rows (random pixels, vectors and actions; episodes of 200 rows), so the cost
 is the real one and nothing is learned.
 
@@ -183,6 +183,7 @@ def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), devi
     from dreamer_sac.agents import make_agent
     from dreamer_sac.presets import resolve
     from dreamer_sac.replay import SequenceReplay
+    from dreamer_sac.utils import timing
 
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
@@ -195,11 +196,12 @@ def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), devi
     fill_replay(replay, 3000, seed)
 
     def step():
+        timing.clear()
         t0 = time.perf_counter()
         m = agent.update(replay)
         total = time.perf_counter() - t0
         out = {"full": total}
-        out.update({k[5:]: v for k, v in m.items() if k.startswith("time/")})
+        out.update(timing.pop())  # the agent's phases (dreamer_sac.utils.timing)
         out["rows_real"], out["rows_imagined"] = m["sac/real_rows"], m["sac/imagined_rows"]
         return out
 
@@ -481,7 +483,7 @@ def main(argv=None):
     ap.add_argument("--sheeprl-keep-freed-memory", action="store_true",
                     help="give SheepRL the glibc malloc setting our agent applies on CPU (see keep_freed_memory)")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--device", default="cpu", help="our device (cuda: the agent's timer synchronises)")
+    ap.add_argument("--device", default="cpu", help="our device (cuda: the phase timer synchronises)")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--iters", type=int, default=2, help="timed iterations per worker per round")
     ap.add_argument("--warmup", type=int, default=2)

@@ -17,6 +17,7 @@ from dreamer_sac.agents.world_model_agent import Rollout
 from dreamer_sac.data import start_mask
 from dreamer_sac.replay import SequenceReplay
 from dreamer_sac.world_model.config import WorldModelConfig
+from dreamer_sac.utils import timing
 
 IMAGE = (5, 16, 16)
 B, T = 3, 6
@@ -125,14 +126,16 @@ def test_update_runs_and_imagined_data_is_discarded(monkeypatch):
     monkeypatch.setattr(ds, "build_sac_rows", spy)
     before = [p.detach().clone() for p in agent.sac.critic.parameters()]
     metrics = agent.update(replay)
+    timing.clear()
     metrics = agent.update(replay)
+    phases = timing.pop()
     gc.collect()
     assert len(captured) == 2 and all(ref() is None for ref in captured), "imagined rows must not outlive the update"
     assert metrics["sac/imagined_rows"] == B * T * 2
     assert all(np.isfinite(v) for v in metrics.values())
-    for key in ("wm/total_loss", "sac/critic_loss", "sac/q_mean", "sac/q_std", "sac/alpha", "sac/entropy",
-                "time/world_model", "time/imagination", "time/critic", "time/actor"):
+    for key in ("wm/total_loss", "sac/critic_loss", "sac/q_mean", "sac/q_std", "sac/alpha", "sac/entropy"):
         assert key in metrics, key
+    assert {"sample", "world_model", "real_targets", "imagination", "critic", "actor"} == set(phases)
     assert any(not torch.equal(b, p) for b, p in zip(before, agent.sac.critic.parameters()))
 
 

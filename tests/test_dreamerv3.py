@@ -19,6 +19,7 @@ from dreamer_sac.replay import SequenceReplay
 from dreamer_sac.utils.guards import NonFiniteError
 from dreamer_sac.world_model.config import WorldModelConfig
 from dreamer_sac.world_model.distributions import make_bins, symexp, twohot_decode
+from dreamer_sac.utils import timing
 
 IMG, VEC, ACT = (5, 32, 32), 125, 2
 B, T = 2, 8
@@ -182,14 +183,15 @@ def test_critic_fits_a_fixed_return_with_slow_regulariser():
 def test_update_returns_finite_metrics_with_documented_keys(replay):
     agent = make_agent()
     for _ in range(2):
+        timing.clear()
         m = agent.update(replay)
     required = ["ac/actor_loss", "ac/critic_loss", "ac/entropy", "ac/return_mean", "ac/return_scale",
-                "ac/value_mean", "ac/adv_mean", "time/world_model", "time/imagination", "time/critic",
-                "time/actor", "wm/total_loss", "wm/grad_norm"]
+                "ac/value_mean", "ac/adv_mean", "wm/total_loss", "wm/grad_norm"]
     for k in required:
         assert k in m, k
     assert all(isinstance(v, float) and math.isfinite(v) for v in m.values()), m
-    assert all(k.split("/")[0] in ("wm", "ac", "time") for k in m)
+    assert all(k.split("/")[0] in ("wm", "ac") for k in m)
+    assert set(timing.pop()) == {"sample", "world_model", "imagination", "critic", "actor"}  # read by the trainer
     assert m["ac/return_scale"] >= 1.0
     assert set(agent.optimizers()) == {"world_model", "actor", "critic"}
     assert agent.optimizers()["world_model"] is agent.world_model.optimizer

@@ -13,6 +13,7 @@ from dreamer_sac.agents.model_free_sac import ModelFreeSACAgent
 from dreamer_sac.replay import SequenceReplay
 from dreamer_sac.training.checkpoint import load_checkpoint, save_checkpoint
 from dreamer_sac.world_model.config import WorldModelConfig
+from dreamer_sac.utils import timing
 
 IMAGE, VEC, ACT = (5, 32, 32), 125, 2
 
@@ -53,13 +54,15 @@ def obs(n=3, seed=0):
 
 def test_update_returns_finite_prefixed_metrics_and_timings():
     agent = make_agent()
+    timing.clear()
     metrics = agent.update(filled_replay())
     for k in ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean", "target_mean",
               "critic_grad_norm", "actor_grad_norm"):
         assert math.isfinite(metrics[f"sac/{k}"]), k
-    for k in ("encoder", "critic", "actor"):
-        assert metrics[f"time/{k}"] >= 0.0
-    assert all(k.startswith(("sac/", "time/")) for k in metrics)
+    assert all(k.startswith("sac/") for k in metrics)
+    phases = timing.pop()  # the phases go to the module timer, which the trainer reads
+    for k in ("sample", "encoder", "targets", "critic", "actor"):
+        assert phases[k] >= 0.0, k
 
 
 def test_encoder_trained_by_critic_not_by_actor(monkeypatch):

@@ -6,14 +6,13 @@
 
 ``obs`` is a dict of numpy arrays batched over N environments (``image`` (N, C, H, W) uint8,
 ``vector`` (N, V)); actions are numpy (N, A) in [-1, 1]. Updates return named floats and log
-nothing themselves.
+nothing themselves; their phases are timed with :mod:`dreamer_sac.utils.timing`, which the trainer
+reads (``time/<phase>``).
 """
 
 from __future__ import annotations
 
-import time
-from contextlib import contextmanager
-from typing import Any, Dict, Iterator, Mapping, Optional, Tuple
+from typing import Any, Dict, Mapping, Tuple
 
 import numpy as np
 import torch
@@ -32,29 +31,6 @@ def obs_to_tensors(obs: Mapping[str, np.ndarray], device: torch.device) -> Tuple
     return image, vector
 
 
-class Timer:
-    """Accumulates wall time per named phase; ``sync`` makes CUDA timings honest."""
-
-    def __init__(self, device: torch.device):
-        self.device = device
-        self.totals: Dict[str, float] = {}
-
-    @contextmanager
-    def __call__(self, name: str) -> Iterator[None]:
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        t0 = time.perf_counter()
-        yield
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        self.totals[name] = self.totals.get(name, 0.0) + time.perf_counter() - t0
-
-    def pop(self) -> Dict[str, float]:
-        out = {f"time_{k}": v for k, v in self.totals.items()}
-        self.totals = {}
-        return out
-
-
 class Agent(nn.Module):
     """Base class. Subclasses set ``on_policy`` and implement ``act`` and ``update``."""
 
@@ -66,7 +42,6 @@ class Agent(nn.Module):
     def __init__(self, device: torch.device):
         super().__init__()
         self._device = torch.device(device)
-        self.timer = Timer(self._device)
         if self._device.type == "cpu":
             # every algorithm gets the same allocator, so equal-wall-time comparisons stay fair
             keep_freed_memory()

@@ -50,6 +50,7 @@ from dreamer_sac.agents.targets import (imagined_nstep_targets, imagined_onestep
                                         rollout_weights)
 from dreamer_sac.agents.world_model_agent import WorldModelAgent
 from dreamer_sac.data import SequenceBatch, start_mask
+from dreamer_sac.utils import timing
 from dreamer_sac.world_model.config import WorldModelConfig
 
 
@@ -81,11 +82,8 @@ def real_transitions(feat: torch.Tensor, batch: SequenceBatch) -> RealTransition
     return RealTransitions(state=s, action=a, reward=r, cont=c, next_state=s_next)
 
 
-def build_sac_rows(agent: "DreamerSACAgent", posterior, batch: SequenceBatch, timer=None) -> SACRows:
+def build_sac_rows(agent: "DreamerSACAgent", posterior, batch: SequenceBatch) -> SACRows:
     """Steps 2-3 of the iteration: the critic targets and the actor states of both sources."""
-    import contextlib
-
-    timer = timer or (lambda name: contextlib.nullcontext())
     world_model, sac, cfg = agent.world_model, agent.sac, agent.cfg
     gamma = sac.cfg.gamma
     feat = world_model.feature(posterior).detach()  # (B, T, F); SAC sees stop-gradient latents
@@ -94,7 +92,7 @@ def build_sac_rows(agent: "DreamerSACAgent", posterior, batch: SequenceBatch, ti
     n_real = n_imag = n_masked = 0
     imag_reward = imag_cont = weight = None
     if cfg.use_real:
-        with timer("real_targets"):
+        with timing.phase("real_targets"):
             real = real_transitions(feat, batch)
             y = one_step_target(real.reward, real.cont, sac.soft_value(real.next_state), gamma)  # Eq. 18
         parts_feat.append(real.state)
@@ -102,7 +100,7 @@ def build_sac_rows(agent: "DreamerSACAgent", posterior, batch: SequenceBatch, ti
         parts_target.append(y)
         n_real = real.state.shape[0]
     if cfg.horizon > 0:
-        with timer("imagination"):
+        with timing.phase("imagination"):
             start = posterior.detach().flatten() if hasattr(posterior, "flatten") else posterior
             if cfg.mask_terminal_starts:
                 # no rollout from the final observation of a terminated episode (untrained heads there)
@@ -166,10 +164,9 @@ class DreamerSACAgent(WorldModelAgent):
 
     # ------------------------------------------------------------------ learning
     def update(self, replay) -> Dict[str, float]:
-        timer = self.timer
         batch, posterior, wm_metrics = self.world_model_step(replay)
-        rows = build_sac_rows(self, posterior, batch, timer)
-        sac_metrics = self.sac.update(rows, timer=timer)
+        rows = build_sac_rows(self, posterior, batch)
+        sac_metrics = self.sac.update(rows)
         metrics = {f"wm/{k}": v for k, v in wm_metrics.items()}
         metrics.update({f"sac/{k}": v for k, v in sac_metrics.items()})
         metrics["sac/real_rows"] = float(rows.n_real)
@@ -178,7 +175,6 @@ class DreamerSACAgent(WorldModelAgent):
         if rows.imagined_reward is not None:
             stats = torch.stack([rows.imagined_reward.mean(), rows.imagined_cont.mean()]).tolist()
             metrics["imagine/reward_mean"], metrics["imagine/cont_mean"] = stats
-        metrics.update({f"time/{k[5:]}": v for k, v in timer.pop().items()})
         return metrics
 
     def optimizers(self):

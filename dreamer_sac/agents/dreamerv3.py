@@ -38,7 +38,6 @@ score-function gradient of ``E[R(clip(u))]``. Evaluation takes the mean ``tanh(m
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import math
 from typing import Dict, Mapping, Optional, Tuple
@@ -51,6 +50,7 @@ from dreamer_sac.agents.sac import mlp
 from dreamer_sac.agents.targets import ReturnNormalizer, lambda_returns, rollout_weights
 from dreamer_sac.agents.world_model_agent import Rollout, WorldModelAgent
 from dreamer_sac.data import SequenceBatch, start_mask
+from dreamer_sac.utils import timing
 from dreamer_sac.utils.guards import NonFiniteError, check_finite
 from dreamer_sac.utils.optim import clip_grad_norm, polyak_update
 from dreamer_sac.world_model.config import WorldModelConfig
@@ -245,16 +245,14 @@ class DreamerV3Agent(WorldModelAgent):
     def _clip(self, params) -> Tensor:
         return clip_grad_norm(params, self.cfg.grad_clip)  # <= 0: measured, not clipped
 
-    def train_actor_critic(self, posterior: RSSMState, batch: Optional[SequenceBatch] = None,
-                           timer=None) -> Dict[str, Tensor]:
+    def train_actor_critic(self, posterior: RSSMState, batch: Optional[SequenceBatch] = None) -> Dict[str, Tensor]:
         """Steps 2-5 of the iteration from posterior states (any batch shape, detached here).
 
         ``batch`` (same (B, T) as ``posterior``) only supplies the :func:`start_mask`; without it
         every start counts. Returns 0-dim tensors (no host sync apart from the finiteness guards).
         """
-        timer = timer or (lambda name: contextlib.nullcontext())
         cfg = self.cfg
-        with timer("imagination"):
+        with timing.phase("imagination"):
             start = posterior.detach().flatten()
             roll = self.imagine(self.imagination_policy, start, cfg.horizon)
             with torch.no_grad():
@@ -267,7 +265,7 @@ class DreamerV3Agent(WorldModelAgent):
                 scale = self.return_norm.scale
         feat = roll.feat[:-1]  # (H, N, F) detached: produced under no_grad
         try:
-            with timer("actor"):
+            with timing.phase("actor"):
                 mean, std = self.actor.dist_params(feat)
                 log_prob = self.actor.log_prob(mean, std, roll.raw_action)
                 entropy = self.actor.entropy(std)
@@ -282,7 +280,7 @@ class DreamerV3Agent(WorldModelAgent):
             self.return_norm.load_state_dict(norm_before)
             self.return_norm.to(self.device)
             raise
-        with timer("critic"):
+        with timing.phase("critic"):
             logits = self.critic(feat)
             with torch.no_grad():
                 slow_logits = self.slow_critic(feat)
@@ -303,14 +301,12 @@ class DreamerV3Agent(WorldModelAgent):
         }
 
     def update(self, replay) -> Dict[str, float]:
-        timer = self.timer
         batch, posterior, wm_metrics = self.world_model_step(replay)
-        ac = self.train_actor_critic(posterior, batch, timer)
+        ac = self.train_actor_critic(posterior, batch)
         metrics = {f"wm/{k}": v for k, v in wm_metrics.items()}
         keys = list(ac)
         vals = torch.stack([ac[k].float().reshape(()) for k in keys]).tolist()  # the single host sync
         metrics.update({f"ac/{k}": v for k, v in zip(keys, vals)})
-        metrics.update({f"time/{k[5:]}": v for k, v in timer.pop().items()})
         return metrics
 
     # ------------------------------------------------------------------ checkpointing

@@ -32,6 +32,7 @@ from dreamer_sac.agents.config import SACConfig
 from dreamer_sac.agents.encoder import ObservationEncoder
 from dreamer_sac.agents.sac import SAC, SACRows
 from dreamer_sac.data import SequenceBatch
+from dreamer_sac.utils import timing
 from dreamer_sac.utils.optim import polyak_update
 from dreamer_sac.world_model.config import WorldModelConfig
 
@@ -76,32 +77,29 @@ class ModelFreeSACAgent(Agent):
         return action.cpu().numpy(), None
 
     # ------------------------------------------------------------------ learning
-    def critic_rows(self, batch: SequenceBatch, timer=None):
+    def critic_rows(self, batch: SequenceBatch):
         """(s, a, y): embeddings of row 0 (with gradient), actions of row 0 and the Eq. 18 targets
         ``y = r_0 + gamma (1 - terminated_0) V(enc(o_1))``, V without gradient."""
         assert batch.shape[1] == 2, f"expected T=2 transition segments, got shape {batch.shape}"
-        timer = timer or self.timer
         dev = self.device
-        with timer("encoder"):
+        with timing.phase("encoder"):
             s = self.encoder(batch.image[:, 0], batch.vector[:, 0])
             with torch.no_grad():
                 next_encoder = self.target_encoder if self.target_encoder is not None else self.encoder
                 s_next = next_encoder(batch.image[:, 1], batch.vector[:, 1])
-        with timer("targets"), torch.no_grad():
+        with timing.phase("targets"), torch.no_grad():
             y = self.sac.td_target(batch.reward[:, 0].to(dev), batch.cont[:, 0].to(dev), s_next)
         return s, batch.action[:, 0].to(dev, torch.float32), y
 
     def update(self, replay) -> Dict[str, float]:
-        """One SAC iteration on ``sac_baseline.batch_size`` replay transitions; ``sac/*`` and ``time/*`` floats."""
-        timer = self.timer
-        with timer("sample"):
+        """One SAC iteration on ``sac_baseline.batch_size`` replay transitions; ``sac/*`` floats."""
+        with timing.phase("sample"):
             batch = replay.sample_transitions(self.cfg.batch_size, self.device)
-        s, a, y = self.critic_rows(batch, timer)
+        s, a, y = self.critic_rows(batch)
         rows = SACRows(critic_feat=s, critic_action=a, critic_target=y, actor_feat=s.detach(), n_real=s.shape[0])
-        metrics = self.sac.update(rows, timer=timer)
+        metrics = self.sac.update(rows)
         self.polyak_target_encoder()
         out = {f"sac/{k}": v for k, v in metrics.items()}
-        out.update({f"time/{k[5:]}": v for k, v in timer.pop().items()})
         return out
 
     @torch.no_grad()

@@ -49,6 +49,7 @@ from dreamer_sac.agents.baselines_config import PPOConfig
 from dreamer_sac.agents.encoder import ObservationEncoder
 from dreamer_sac.agents.sac import mlp
 from dreamer_sac.agents.targets import gae
+from dreamer_sac.utils import timing
 from dreamer_sac.utils.guards import check_finite
 from dreamer_sac.utils.optim import clip_grad_norm
 from dreamer_sac.world_model.config import WorldModelConfig
@@ -276,15 +277,15 @@ class PPOAgent(Agent):
             self.rollout.clear()
 
     def _update(self) -> Dict[str, float]:
-        cfg, timer = self.cfg, self.timer
-        with timer("gae"):
+        cfg = self.cfg
+        with timing.phase("gae"):
             data = self.rollout_tensors()
             adv_all, ret_all = self.compute_advantages(data)
         n = adv_all.shape[0]
         params = [p for group in self.optimizer.param_groups for p in group["params"]]
         sums = torch.zeros(6, device=self.device)
         count = 0
-        with timer("optimize"):
+        with timing.phase("optimize"):
             for _ in range(cfg.epochs):
                 perm = torch.randperm(n, device=self.device)
                 for start in range(0, n, cfg.minibatch_size):
@@ -313,7 +314,6 @@ class PPOAgent(Agent):
         metrics["ppo/std"] = float(self.log_std.detach().exp().mean())
         metrics["ppo/rollout_steps"] = float(n)
         metrics["ppo/dropped_records"] = float(self.dropped_records)
-        metrics.update({f"time/{k[5:]}": v for k, v in timer.pop().items()})
         return metrics
 
     def optimizers(self) -> Dict[str, torch.optim.Optimizer]:

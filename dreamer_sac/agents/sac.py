@@ -17,8 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-import contextlib
-
+from dreamer_sac.utils import timing
 from dreamer_sac.utils.guards import check_finite
 from dreamer_sac.utils.optim import clip_grad_norm, polyak_update
 from dreamer_sac.world_model.networks import hidden_layers
@@ -141,10 +140,6 @@ class TwinCritic(nn.Module):
         return x.squeeze(-1)
 
 
-def _no_timer(name):
-    return contextlib.nullcontext()
-
-
 class SAC(nn.Module):
     """Actor, twin critics, Polyak target critics, learned temperature and their optimisers.
 
@@ -215,7 +210,7 @@ class SAC(nn.Module):
     def _clip(self, params: List[Tensor]) -> Tensor:
         return clip_grad_norm(params, self.cfg.grad_clip)  # grad_clip <= 0: the norm only
 
-    def update(self, rows: SACRows, timer=None) -> Dict[str, float]:
+    def update(self, rows: SACRows) -> Dict[str, float]:
         """One SAC step (Algorithm 1, lines "Update critics" .. "Soft-update target critics") on
         ``rows`` (:class:`SACRows`): critic regression of ``critic_feat``/``critic_action`` on
         ``critic_target`` (Eq. 18 / 19 targets, real and imagined rows concatenated), actor and
@@ -239,10 +234,9 @@ class SAC(nn.Module):
         assert critic_weight is None or critic_weight.shape == (B,), f"critic_weight must be ({B},)"
         assert actor_weight is None or actor_weight.shape == actor_feat.shape[:1], f"actor_weight must be ({actor_feat.shape[0]},)"
 
-        timer = timer or _no_timer
-        with timer("critic"):
+        with timing.phase("critic"):
             critic_stats = self.update_critic(critic_feat, critic_action, critic_target, critic_weight)
-        with timer("actor"):
+        with timing.phase("actor"):
             actor_stats = self.update_actor(actor_feat, actor_weight)
         stats = torch.stack([*critic_stats.values(), *actor_stats.values()]).tolist()  # the single host sync
         return dict(zip([*critic_stats, *actor_stats], stats))

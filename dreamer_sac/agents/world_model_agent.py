@@ -22,6 +22,7 @@ import torch
 
 from dreamer_sac.agents.base import Agent, obs_to_tensors
 from dreamer_sac.data import SequenceBatch
+from dreamer_sac.utils import timing
 from dreamer_sac.world_model.config import WorldModelConfig
 from dreamer_sac.world_model.model import WorldModel
 from dreamer_sac.world_model.rssm import RSSMState
@@ -113,9 +114,8 @@ class WorldModelAgent(Agent):
         """Steps 1-2 of every world-model agent's iteration: sample B x T real rows, one
         world-model update; returns (batch, detached posterior states (B, T), metrics). Shared by
         Dreamer-SAC and the DreamerV3 baseline so both train the world model identically."""
-        timer = self.timer
-        with timer("sample"):
+        with timing.phase("sample"):
             batch = replay.sample(self.batch_size, self.seq_len, self.device)
-        with timer("world_model"):
+        with timing.phase("world_model"):
             posterior, metrics = self.world_model.train_step(batch)
         return batch, posterior, metrics

@@ -32,6 +32,7 @@ from dreamer_sac.training.evaluation import EpisodeStats, evaluate_policy, summa
 from dreamer_sac.utils.guards import NonFiniteError
 from dreamer_sac.training.logger import Logger
 from dreamer_sac.utils.atomic import atomic_write_json, json_safe
+from dreamer_sac.utils import timing
 from dreamer_sac.utils.rundir import RunDir
 
 
@@ -295,14 +296,19 @@ class Trainer:
         return time.perf_counter() - t0
 
     def _guarded_update(self) -> Dict[str, float]:
+        """One ``agent.update`` with its phase times (``time/<phase>``, read from
+        :mod:`dreamer_sac.utils.timing`); ``{}`` for an update skipped as non-finite."""
         try:
-            return self.agent.update(self.replay)
+            metrics = self.agent.update(self.replay)
         except NonFiniteError as exc:
+            timing.clear()  # the phases of the failed update are not logged
             if self.tcfg.nonfinite == "skip":
                 self.counters["skipped_updates"] += 1
                 self.logger.log(self.counters["step"], {"skipped_updates": self.counters["skipped_updates"]}, "train")
                 return {}
             raise
+        metrics.update({f"time/{k}": v for k, v in timing.pop().items()})
+        return metrics
 
     def close(self) -> None:
         if self._eval_worker is not None:

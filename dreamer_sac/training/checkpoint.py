@@ -19,166 +19,34 @@ deleted last. A crash at any point leaves ``latest`` naming a complete checkpoin
 Loading checks ``state.json`` (strict JSON), each file's size and sha256, parses safetensors and
 compares every key and shape with the live modules before touching them; any problem raises one
 :class:`CheckpointError` naming the file (and key) involved.
+
+Modules: this one (saving, the checkpoint directories, loading), ``checkpoint_codec`` (file
+names, the error, the ``state.json`` value codec), ``checkpoint_rng`` (RNG states),
+``checkpoint_validate`` (checks before loading). Import everything from here.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import math
-import os
-import random
-import re
 import shutil
 import time
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Union
+from typing import Any, Dict, Mapping, Optional
 
-import numpy as np
 import safetensors.torch
 import torch
 
+# the pieces (codec + names, RNG states, validation); their public names are re-exported here
+from dreamer_sac.training.checkpoint_codec import (_CKPT_RE, EXTRA_FILE, FORMAT, LATEST_FILE, MODEL_FILE,  # noqa: F401
+                                                   OPTIM_FILE, STATE_FILE, TENSOR_FILES, CheckpointError, PathLike,
+                                                   _cpu_copy, _decode, _encode, _reject_constant)
+from dreamer_sac.training.checkpoint_rng import capture_rng, restore_rng  # noqa: F401
+from dreamer_sac.training.checkpoint_validate import _load_modules, _load_optimizers, _read_tensors
 from dreamer_sac.utils.atomic import TMP_MARK, atomic_dir, atomic_write_text
-
-PathLike = Union[str, os.PathLike]
-
-FORMAT = "dreamer_sac.checkpoint/1"
-MODEL_FILE = "model.safetensors"
-OPTIM_FILE = "optim.safetensors"
-EXTRA_FILE = "extra.safetensors"
-STATE_FILE = "state.json"
-LATEST_FILE = "latest"
-TENSOR_FILES = (MODEL_FILE, OPTIM_FILE, EXTRA_FILE)
-_CKPT_RE = re.compile(r"^ckpt_(\d+)$")
-# JSON encodings of values that plain JSON cannot hold; a dict using one of these keys itself is
-# stored in the "__dict__" pair form so it can never be confused with an encoded value.
-_MARKERS = ("__tensor__", "__ndarray__", "__tuple__", "__float__", "__dict__")
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint file is missing, corrupt, foreign or does not match the live objects."""
-
-    def __init__(self, path: PathLike, problem: str) -> None:
-        self.path = str(path)
-        self.problem = problem
-        super().__init__(f"{self.path}: {problem}")
-
 
 def checkpoint_name(step: int) -> str:
     return f"ckpt_{int(step):09d}"
-
-
-# ---------------------------------------------------------------------------- value encoding
-def _cpu_copy(t: torch.Tensor) -> torch.Tensor:
-    t = t.detach()
-    t = t.cpu() if t.device.type != "cpu" else t.clone()  # own storage: safetensors rejects sharing
-    return t.contiguous()
-
-
-def _encode(obj: Any, key: str, tensors: Dict[str, torch.Tensor]) -> Any:
-    """JSON-able form of ``obj``; tensors go to ``tensors`` under unique keys derived from ``key``."""
-
-    def new_key(k: str) -> str:
-        out, i = k, 1
-        while out in tensors:
-            out, i = f"{k}#{i}", i + 1
-        return out
-
-    if obj is None or isinstance(obj, (bool, str)):
-        return obj
-    if isinstance(obj, (int, np.integer)) and not isinstance(obj, bool):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        f = float(obj)
-        return f if math.isfinite(f) else {"__float__": repr(f)}
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, torch.Tensor):
-        k = new_key(key)
-        tensors[k] = _cpu_copy(obj)
-        return {"__tensor__": k}
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.hasobject:
-            raise TypeError(f"{key}: object arrays cannot be stored in a checkpoint")
-        k = new_key(key)
-        tensors[k] = torch.from_numpy(np.ascontiguousarray(obj).copy())
-        return {"__ndarray__": k}
-    if isinstance(obj, tuple):
-        return {"__tuple__": [_encode(v, f"{key}/{i}", tensors) for i, v in enumerate(obj)]}
-    if isinstance(obj, list):
-        return [_encode(v, f"{key}/{i}", tensors) for i, v in enumerate(obj)]
-    if isinstance(obj, Mapping):
-        if all(isinstance(k, str) and k not in _MARKERS for k in obj):
-            return {k: _encode(v, f"{key}/{k}", tensors) for k, v in obj.items()}
-        return {"__dict__": [[_encode(k, f"{key}/k{i}", tensors), _encode(v, f"{key}/{k}", tensors)] for i, (k, v) in enumerate(obj.items())]}
-    raise TypeError(f"{key}: cannot store a {type(obj).__name__} in a checkpoint (use JSON types or tensors)")
-
-
-def _decode(obj: Any, tensors: Dict[str, torch.Tensor], where: str) -> Any:
-    if isinstance(obj, list):
-        return [_decode(v, tensors, where) for v in obj]
-    if not isinstance(obj, dict):
-        return obj
-    if len(obj) == 1:
-        (mark, val), = obj.items()
-        if mark in ("__tensor__", "__ndarray__"):
-            if not isinstance(val, str) or val not in tensors:
-                raise CheckpointError(where, f"tensor {val!r} referenced by {STATE_FILE} is missing")
-            return tensors[val] if mark == "__tensor__" else tensors[val].numpy()
-        if mark == "__tuple__":
-            return tuple(_decode(v, tensors, where) for v in val)
-        if mark == "__float__":
-            return float(val)
-        if mark == "__dict__":
-            return {_hashable(_decode(k, tensors, where)): _decode(v, tensors, where) for k, v in val}
-    return {k: _decode(v, tensors, where) for k, v in obj.items()}
-
-
-def _hashable(k: Any) -> Any:
-    return tuple(_hashable(x) for x in k) if isinstance(k, (list, tuple)) else k
-
-
-# ---------------------------------------------------------------------------- RNG states
-def capture_rng() -> Dict[str, Any]:
-    """Python, numpy (legacy global) and torch (CPU + initialised CUDA) RNG states."""
-    np_state = np.random.get_state(legacy=False)
-    np_state = {
-        "bit_generator": np_state["bit_generator"],
-        "state": {"key": [int(x) for x in np_state["state"]["key"]], "pos": int(np_state["state"]["pos"])},
-        "has_gauss": int(np_state["has_gauss"]),
-        "gauss": float(np_state["gauss"]),
-    }
-    out: Dict[str, Any] = {"python": random.getstate(), "numpy": np_state, "torch": torch.get_rng_state()}
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        out["cuda"] = list(torch.cuda.get_rng_state_all())
-    return out
-
-
-def restore_rng(state: Mapping[str, Any]) -> None:
-    """Put back the RNG states of a loaded checkpoint (the dict from :func:`load_checkpoint`, or its
-    ``"rng"`` entry). CUDA states are restored only where CUDA is available."""
-    rng = state.get("rng", state)
-    if rng is None:
-        raise ValueError("checkpoint holds no RNG state (saved with include_rng=False)")
-    if "python" in rng:
-        v = rng["python"]
-        random.setstate((v[0], tuple(v[1]), v[2]))
-    if "numpy" in rng:
-        s = rng["numpy"]
-        np.random.set_state(
-            {
-                "bit_generator": s["bit_generator"],
-                "state": {"key": np.asarray(s["state"]["key"], dtype=np.uint32), "pos": int(s["state"]["pos"])},
-                "has_gauss": int(s["has_gauss"]),
-                "gauss": float(s["gauss"]),
-            }
-        )
-    if "torch" in rng:
-        torch.set_rng_state(rng["torch"].to(torch.uint8).cpu())
-    if rng.get("cuda") and torch.cuda.is_available():
-        states = list(rng["cuda"])[: torch.cuda.device_count()]
-        for i, s in enumerate(states):
-            torch.cuda.set_rng_state(s.to(torch.uint8).cpu(), device=i)
 
 
 # ---------------------------------------------------------------------------- saving
@@ -341,104 +209,6 @@ def resolve_checkpoint(path: PathLike) -> Path:
     raise CheckpointError(p, "does not exist")
 
 
-def _read_tensors(path: Path, meta: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
-    if not path.is_file():
-        raise CheckpointError(path, "missing")
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise CheckpointError(path, f"unreadable ({e})") from None
-    try:
-        want_bytes, want_sha = int(meta["bytes"]), str(meta["sha256"])
-    except (KeyError, TypeError, ValueError):
-        raise CheckpointError(path, f"{STATE_FILE} has no valid size/checksum entry for this file") from None
-    if len(data) != want_bytes:
-        raise CheckpointError(path, f"size {len(data)} bytes, expected {want_bytes} (truncated or replaced)")
-    if hashlib.sha256(data).hexdigest() != want_sha:
-        raise CheckpointError(path, "sha256 mismatch (corrupt or replaced file)")
-    try:
-        tensors = safetensors.torch.load(data)
-    except Exception as e:  # SafetensorError and friends: never fall back to another loader
-        raise CheckpointError(path, f"not a valid safetensors file ({e})") from None
-    return tensors
-
-
-def _load_modules(path: Path, doc: dict, tensors: Dict[str, torch.Tensor], modules: Mapping[str, torch.nn.Module], strict: bool) -> None:
-    saved = doc.get("modules")
-    if not isinstance(saved, dict):
-        raise CheckpointError(path.parent / STATE_FILE, "no module list")
-    by_module: Dict[str, Dict[str, torch.Tensor]] = {}
-    for key, t in tensors.items():
-        name, sep, sub = key.partition("/")
-        if not sep:
-            raise CheckpointError(path, f"unexpected key {key!r} (not '<module>/<key>')")
-        by_module.setdefault(name, {})[sub] = t
-    if strict:
-        extra = sorted((set(by_module) | set(saved)) - set(modules))
-        if extra:
-            raise CheckpointError(path, f"holds modules {extra} that were not given (pass strict=False to ignore)")
-    # Check everything first so that a mismatch leaves every module untouched.
-    for name, module in modules.items():
-        if name not in by_module and name not in saved:
-            raise CheckpointError(path, f"module {name!r} is not in the checkpoint (has {sorted(saved)})")
-        got = by_module.get(name, {})
-        want = module.state_dict()
-        missing = [k for k in want if k not in got]
-        unexpected = [k for k in got if k not in want]
-        if missing:
-            raise CheckpointError(path, f"missing key {name}/{missing[0]!s} ({len(missing)} missing)")
-        if unexpected:
-            raise CheckpointError(path, f"unexpected key {name}/{unexpected[0]!s} ({len(unexpected)} unexpected)")
-        for k, v in want.items():
-            if isinstance(v, torch.Tensor) and tuple(got[k].shape) != tuple(v.shape):
-                raise CheckpointError(path, f"key {name}/{k} has shape {tuple(got[k].shape)} in the file, module expects {tuple(v.shape)}")
-    for name, module in modules.items():
-        try:
-            module.load_state_dict(by_module.get(name, {}), strict=True)
-        except Exception as e:
-            raise CheckpointError(path, f"module {name!r}: {e}") from None
-
-
-_PARAM_SHAPED_STATE = ("exp_avg", "exp_avg_sq", "max_exp_avg_sq", "momentum_buffer", "square_avg", "acc_delta", "sum", "grad_avg", "ax", "prev", "mu_product")
-
-
-def _load_optimizers(path: Path, doc: dict, tensors: Dict[str, torch.Tensor], optimizers: Mapping[str, torch.optim.Optimizer], strict: bool) -> None:
-    saved = doc.get("optimizers")
-    if not isinstance(saved, dict):
-        raise CheckpointError(path.parent / STATE_FILE, "no optimizer list")
-    if strict:
-        extra = sorted(set(saved) - set(optimizers))
-        if extra:
-            raise CheckpointError(path, f"holds optimizers {extra} that were not given (pass strict=False to ignore)")
-    decoded = {}
-    for name, opt in optimizers.items():
-        if name not in saved:
-            raise CheckpointError(path, f"optimizer {name!r} is not in the checkpoint (has {sorted(saved)})")
-        sd = _decode(saved[name], tensors, str(path))
-        if not isinstance(sd, dict) or "state" not in sd or "param_groups" not in sd:
-            raise CheckpointError(path, f"optimizer {name!r}: malformed state dict")
-        groups = opt.param_groups
-        if len(sd["param_groups"]) != len(groups) or any(
-            len(g["params"]) != len(s["params"]) for g, s in zip(groups, sd["param_groups"])
-        ):
-            raise CheckpointError(
-                path,
-                f"optimizer {name!r}: parameter groups {[len(s['params']) for s in sd['param_groups']]} in the file "
-                f"vs {[len(g['params']) for g in groups]} live",
-            )
-        for g, s in zip(groups, sd["param_groups"]):
-            for p, pid in zip(g["params"], s["params"]):
-                for k, v in (sd["state"].get(pid) or {}).items():
-                    if k in _PARAM_SHAPED_STATE and isinstance(v, torch.Tensor) and tuple(v.shape) != tuple(p.shape):
-                        raise CheckpointError(path, f"key {name}/state/{pid}/{k} has shape {tuple(v.shape)}, parameter has {tuple(p.shape)}")
-        decoded[name] = sd
-    for name, opt in optimizers.items():
-        try:
-            opt.load_state_dict(decoded[name])
-        except Exception as e:
-            raise CheckpointError(path, f"optimizer {name!r}: {e}") from None
-
-
 def load_checkpoint(
     path: PathLike,
     modules: Optional[Mapping[str, torch.nn.Module]] = None,
@@ -495,7 +265,3 @@ def load_checkpoint(
     except (KeyError, TypeError, ValueError):
         raise CheckpointError(state_path, "no valid step") from None
     return {"step": step, "state": user_state, "extra_tensors": extra, "rng": rng, "path": ckpt}
-
-
-def _reject_constant(name: str) -> Any:
-    raise ValueError(f"non-standard JSON constant {name}")

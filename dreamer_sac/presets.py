@@ -126,9 +126,24 @@ def resolve(algo: str, preset: str, sets: Sequence[str] | Mapping[str, Any] = ()
     return cfg.validate()
 
 
+# Fields added after runs were already saved, with the value that reproduces what those runs did.
+# A saved config without the field predates it, so it is rebuilt with the old behaviour (its
+# checkpoints load and evaluate as before; a resumed run continues as it started).
+LEGACY_DEFAULTS: Dict[str, Any] = {
+    "world_model.twohot_decode": "symexp_mean",  # issue 12: two-hot decode/encode pair
+    "dreamer_sac.mask_terminal_starts": False,  # issue 12: rollouts from terminal observations
+    "sac_baseline.target_encoder": False,  # issue 12: no target encoder (its checkpoints lack one)
+}
+
+
 def config_from_dict(data: Mapping[str, Any]) -> Config:
-    """Rebuild a saved config (e.g. ``config.json`` of a run), validating every key."""
+    """Rebuild a saved config (e.g. ``config.json`` of a run), validating every key. Fields the
+    saved config lacks take their :data:`LEGACY_DEFAULTS` value where one exists."""
     cfg = Config()
+    for dotted, value in LEGACY_DEFAULTS.items():
+        block, name = dotted.split(".")
+        if isinstance(data.get(block), Mapping) and name not in data[block]:
+            apply_overrides(cfg, {dotted: value})
     apply_overrides(cfg, data)
     return cfg.validate()
 

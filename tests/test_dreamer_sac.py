@@ -211,3 +211,19 @@ def test_reach_weighting_weighs_imagined_rows_by_the_product_of_earlier_continue
         torch.testing.assert_close(imag[k], torch.full((n,), w))
     agent.cfg.imagined_weighting = "none"
     assert build_sac_rows(agent, post, batch).weight is None
+
+
+def test_configs_saved_before_issue_12_load_with_the_old_behaviour():
+    """A saved config without the issue-12 fields rebuilds the old decode, starts and SAC target."""
+    from dreamer_sac.presets import LEGACY_DEFAULTS, config_from_dict, resolve
+
+    new = resolve("dreamer-sac", "debug").to_dict()
+    assert new["world_model"]["twohot_decode"] == "expected" and new["dreamer_sac"]["mask_terminal_starts"]
+    old = {k: dict(v) if isinstance(v, dict) else v for k, v in new.items()}
+    for dotted in LEGACY_DEFAULTS:
+        block, name = dotted.split(".")
+        del old[block][name]
+    cfg = config_from_dict(old)
+    assert cfg.world_model.twohot_decode == "symexp_mean"
+    assert cfg.dreamer_sac.mask_terminal_starts is False and cfg.sac_baseline.target_encoder is False
+    assert config_from_dict(new).to_dict() == new  # a current config is rebuilt exactly

@@ -1,0 +1,87 @@
+"""Every registered algorithm, end to end on the simulator-free task (``env.kind=fake``), fast:
+it trains a few dozen steps through ``dreamer-sac train``, is deterministic (same seed -> same
+metrics), and survives a kill after its first checkpoint: ``--resume`` continues from there to the
+end with no gap or duplicate in the log, and the checkpoint evaluates through ``dreamer-sac eval``.
+
+Parametrised over ``registry.names()``, so a newly registered algorithm is covered too."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dreamer_sac.agents import registry
+from dreamer_sac.cli import main as cli_main
+from dreamer_sac.training import loop
+from dreamer_sac.training.logger import read_metrics
+
+STEPS, PREFILL, CHECKPOINT, LOG = 48, 16, 24, 8
+SETS = ["env.kind=fake", "env.horizon=20", "train.async_env=false", "train.threads=1", "train.precision=fp32",
+        "train.tensorboard=false", f"train.total_steps={STEPS}", f"train.prefill={PREFILL}",
+        f"train.checkpoint_every={CHECKPOINT}", f"train.log_every={LOG}", "train.eval_every=0",
+        "train.final_eval_episodes=1", "train.train_ratio=0.25", "seed=5"]
+# PPO updates once per rollout: make one fit into the run after the checkpoint
+ALGO_SETS = {"ppo": ["ppo.rollout_steps=16", "ppo.minibatch_size=8", "ppo.epochs=1"]}
+VOLATILE = ("time", "wall_time", "steps_per_s")
+
+
+def _stable(record: dict) -> dict:
+    return {k: v for k, v in record.items() if not any(k == x or k.endswith("/" + x) or "/time/" in k for x in VOLATILE)}
+
+
+def _train(out: Path, algo: str) -> int:
+    argv = ["train", "--algo", algo, "--preset", "debug", "--out", str(out), "--no-progress"]
+    for s in SETS + ALGO_SETS.get(algo, []):
+        argv += ["--set", s]
+    return cli_main(argv)
+
+
+class _Killed(BaseException):
+    """Stands in for SIGKILL: not an Exception, so nothing on the way up handles it."""
+
+
+@pytest.mark.parametrize("algo", registry.names())
+def test_trains_and_is_deterministic_on_the_fake_task(tmp_path, algo):
+    runs = [tmp_path / "a", tmp_path / "b"]
+    for out in runs:
+        assert _train(out, algo) == 0
+    a, b = (read_metrics(out / "metrics.jsonl") for out in runs)
+    summary = json.loads((runs[0] / "train_summary.json").read_text())
+    assert summary["algo"] == algo and summary["counters"]["step"] == STEPS
+    assert summary["counters"]["updates"] >= 1, "the run must have trained"
+    losses = [v for r in a for k, v in r.items() if k.endswith("_loss")]
+    assert losses and all(np.isfinite(losses))
+    assert any(k.startswith("train/time/") for r in a for k in r), "the trainer logs the phase times"
+    assert [_stable(r) for r in a] == [_stable(r) for r in b], "same seed and config must give identical metrics"
+
+
+@pytest.mark.parametrize("algo", registry.names())
+def test_killed_after_a_checkpoint_resumes_to_the_end_and_evaluates(tmp_path, algo, monkeypatch):
+    out = tmp_path / "run"
+    original = loop.Trainer._checkpoint
+
+    def checkpoint_then_die(self):
+        path = original(self)
+        if self.counters["step"] == CHECKPOINT:
+            raise _Killed()
+        return path
+
+    monkeypatch.setattr(loop.Trainer, "_checkpoint", checkpoint_then_die)
+    with pytest.raises(_Killed):
+        _train(out, algo)
+    monkeypatch.setattr(loop.Trainer, "_checkpoint", original)
+    assert not (out / "train_summary.json").exists()
+    assert (out / "checkpoints" / "latest").read_text().strip().endswith(str(CHECKPOINT))
+
+    assert cli_main(["train", "--resume", str(out), "--no-progress"]) == 0
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["counters"]["step"] == STEPS
+    lines = read_metrics(out / "metrics.jsonl")
+    periodic = [r["step"] for r in lines if "train/steps_per_s" in r]
+    assert periodic == list(range(LOG, STEPS + 1, LOG)), "the log must have no gap and no duplicate step"
+    assert cli_main(["eval", str(out), "--scenarios", "test", "--episodes", "1"]) == 0
+    result = json.loads((out / "eval_test.json").read_text())
+    assert result["algo"] == algo and result["summary"]["episodes"] == 1

@@ -126,7 +126,7 @@ def train(config: "Config", run_dir, minutes: Optional[float] = None, progress: 
     ``stop_reason``. Load the result with :func:`load`."""
     from dreamer_sac.agents import make_agent
     from dreamer_sac.envs.config import check_metadrive_options
-    from dreamer_sac.training.loop import Trainer
+    from dreamer_sac.training.loop import build_trainer
     from dreamer_sac.training.run import new_run_dir, setup_torch
 
     config.validate()
@@ -135,7 +135,7 @@ def train(config: "Config", run_dir, minutes: Optional[float] = None, progress: 
                           f"{run_dir} already holds a run: pass overwrite=True to start afresh").path
     device = setup_torch(config)
     agent = make_agent(config, device)
-    trainer = Trainer(config, agent, run_dir, progress=progress, minutes=minutes)
+    trainer = build_trainer(config, agent, run_dir, progress=progress, minutes=minutes)
     try:
         return trainer.run()
     finally:

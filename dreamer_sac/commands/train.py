@@ -14,7 +14,7 @@ from dreamer_sac.agents.base import resolve_device
 from dreamer_sac.config import ConfigError
 from dreamer_sac.presets import Config, resolve
 from dreamer_sac.training.checkpoint import latest_checkpoint
-from dreamer_sac.training.loop import Trainer, TrainingStopped
+from dreamer_sac.training.loop import TrainingStopped, build_trainer
 from dreamer_sac.training.run import default_run_dir, new_run_dir, read_run_config, setup_torch
 from dreamer_sac.utils.atomic import atomic_write_json
 from dreamer_sac.utils.machine import machine_description
@@ -59,8 +59,8 @@ def main(args) -> int:
                                                 "machine": machine_description(), "resumed": resume})
     counts = agent.parameter_counts()
     print(f"[dreamer-sac] trainable parameters: {sum(counts.values()):,} ({counts})", flush=True)
-    trainer = Trainer(cfg, agent, run_dir, progress=not getattr(args, "no_progress", False),
-                      minutes=getattr(args, "minutes", None), resume=resume)
+    trainer = build_trainer(cfg, agent, run_dir, progress=not getattr(args, "no_progress", False),
+                            minutes=getattr(args, "minutes", None), resume=resume)
     try:
         result = trainer.run()
     except TrainingStopped as exc:

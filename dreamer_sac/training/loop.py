@@ -1,4 +1,4 @@
-"""The training loop, built from parts handed in: an env (worker), an agent, a replay, a logger.
+"""The training loop, built from parts handed in: an agent, a replay, an env factory, a logger.
 
 It knows nothing of the method: every algorithm implements :class:`~dreamer_sac.agents.base.Agent`.
 Per env step (paper Algorithm 1, one iteration per step at ``train_ratio = 1``)::
@@ -10,15 +10,20 @@ Per env step (paper Algorithm 1, one iteration per step at ``train_ratio = 1``):
 
 The update that runs while the simulator steps sees the replay up to row t-1; that one-step lag is
 the price of overlapping simulation with learning (``train.async_env=false`` removes it).
+
+:func:`build_trainer` builds the parts from a whole :class:`~dreamer_sac.presets.Config` (the
+CLI, ``dreamer_sac.train`` and the tests call it); :class:`Trainer` itself only sees ``cfg.train``.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import random
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Optional
+from typing import Any, Callable, Dict, Mapping, Optional
 
 import numpy as np
 import torch
@@ -28,12 +33,15 @@ from dreamer_sac.envs.config import SCENARIO_SETS
 from dreamer_sac.envs.workers import EnvFactory, EnvWorker, LocalEnv, WorkerError
 from dreamer_sac.replay import SequenceReplay
 from dreamer_sac.training.checkpoint import latest_checkpoint, load_checkpoint, restore_rng, save_checkpoint
+from dreamer_sac.training.config import TrainConfig
 from dreamer_sac.training.evaluation import EpisodeStats, evaluate_policy, summarize_episodes
 from dreamer_sac.utils.guards import NonFiniteError
 from dreamer_sac.training.logger import Logger
 from dreamer_sac.utils.atomic import atomic_write_json, json_safe
 from dreamer_sac.utils import timing
 from dreamer_sac.utils.rundir import RunDir
+
+MakeEnv = Callable[[str], Callable[[], Any]]  # scenario set name -> picklable env factory
 
 
 class TrainingStopped(RuntimeError):
@@ -62,57 +70,248 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+@dataclass
+class _Episode:
+    """What acting carries from one env step to the next within an episode."""
+
+    obs: Dict[str, np.ndarray]
+    prev_action: np.ndarray
+    is_first: bool = True
+    agent_state: Any = None
+    stats: EpisodeStats = field(default_factory=EpisodeStats)
+
+
+@dataclass
+class _Step:
+    """One env step's outcome, before it is stored."""
+
+    action: np.ndarray
+    next_obs: Dict[str, np.ndarray]
+    reward: float
+    terminated: bool
+    truncated: bool
+    info: Dict[str, Any]
+
+
+@dataclass
+class ResumeState:
+    """What a checkpoint restores into the trainer (the agent and replay are restored in place)."""
+
+    step: int
+    counters: Dict[str, Any]
+    action_rng: Dict[str, Any]
+
+
+def restore_training(run_dir, agent: Agent, replay: SequenceReplay) -> ResumeState:
+    """Load the newest checkpoint of ``run_dir`` into ``agent`` (weights, optimisers, extra state)
+    and ``replay`` (its rows up to the checkpoint, its sampling RNG), restore the global RNGs, and
+    return the trainer's part (counters, action RNG, step)."""
+    files = RunDir(run_dir)
+    ckpt = latest_checkpoint(files.checkpoints)
+    if ckpt is None:
+        raise TrainingStopped(f"--resume {run_dir}: no checkpoint found under {files.checkpoints}")
+    loaded = load_checkpoint(ckpt, {"agent": agent}, agent.optimizers())
+    state = loaded["state"]
+    agent.load_extra_state(loaded["extra_tensors"])
+    replay.load(files.replay, upto=int(state["replay_rows"]))
+    replay.set_rng_state(state["replay_rng"])
+    restore_rng(loaded)
+    return ResumeState(int(loaded["step"]), dict(state["counters"]), state["action_rng"])
+
+
 class Trainer:
-    def __init__(self, cfg, agent: Agent, run_dir: Path, progress: bool = True, minutes: Optional[float] = None,
-                 resume: bool = False):
-        self.cfg = cfg
-        self.tcfg = cfg.train
-        self.agent = agent
+    """Trains ``agent`` on envs made by ``make_env(scenarios)``, storing rows in ``replay`` and
+    metrics in ``logger``, as ``tcfg`` (a :class:`~dreamer_sac.training.config.TrainConfig`) says.
+
+    ``run_dir`` receives checkpoints, the replay and the summary; ``seed`` seeds the env resets
+    and the prefill actions; ``config`` (the resolved config as a dict) is saved in every
+    checkpoint and names the run in the summary; ``resume`` continues from a checkpoint
+    (:func:`restore_training`)."""
+
+    def __init__(self, agent: Agent, replay: SequenceReplay, make_env: MakeEnv, logger: Logger, tcfg: TrainConfig,
+                 *, run_dir, seed: int = 0, config: Optional[Mapping[str, Any]] = None, progress: bool = True,
+                 minutes: Optional[float] = None, resume: Optional[ResumeState] = None):
+        self.agent, self.replay, self.make_env, self.logger, self.tcfg = agent, replay, make_env, logger, tcfg
         self.run_dir = Path(run_dir)
         self.files = RunDir(run_dir)
+        self.seed = int(seed)
+        self.config = dict(config or {})
         self.progress = progress
         self.minutes = minutes
-        env_cfg = cfg.env
-        self.replay = SequenceReplay(self.tcfg.replay_rows, env_cfg.image_shape, env_cfg.vector_dim,
-                                     env_cfg.action_dim, seed=cfg.seed)
-        self.action_rng = np.random.default_rng(cfg.seed + 1)
+        self.action_dim = replay.action_dim
+        self.action_rng = np.random.default_rng(self.seed + 1)
         self.counters = {"step": 0, "updates": 0, "episodes": 0, "worker_restarts": 0, "dropped_episodes": 0,
                          "skipped_updates": 0, "wall_time": 0.0}
-        resume_step = None
-        if resume:
-            resume_step = self._restore()
-        self.logger = Logger(self.run_dir, use_tensorboard=self.tcfg.tensorboard, resume_step=resume_step)
+        if resume is not None:
+            self.counters.update(resume.counters)
+            self.action_rng.bit_generator.state = resume.action_rng
+            self._close_open_episode()
         # on-policy agents learn from their own actions only: no random prefill for them
-        self.prefill = 0 if agent.on_policy else self.tcfg.prefill
+        self.prefill = 0 if agent.on_policy else tcfg.prefill
         self._eval_worker: Optional[EnvWorker] = None
         self._train_env = None
+        self._pbar = None
+        self._acc = _MeanAccumulator()
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> Dict[str, Any]:
+        """Train to ``total_steps`` (or the ``minutes`` deadline); returns the summary it saves."""
+        self._start()
+        stop_reason = "total_steps"
+        try:
+            while self.counters["step"] < self.tcfg.total_steps:
+                if self._deadline is not None and time.perf_counter() > self._deadline:
+                    stop_reason = "minutes"
+                    break
+                step = self._step()
+                if step is None:  # the simulator worker failed: restarted, episode dropped
+                    continue
+                self._store(step)
+                if step.terminated or step.truncated:
+                    self._end_episode(step)
+                else:
+                    self._episode.obs, self._episode.is_first = step.next_obs, False
+                    self._episode.prev_action = step.action.astype(np.float32)
+                self._log_progress()
+                self._evaluate_due()
+                self._checkpoint_due()
+        except NonFiniteError as exc:
+            path = self._checkpoint()
+            raise TrainingStopped(f"stopped at env step {self.counters['step']}: {exc}. The last good state is saved "
+                                  f"in {path}; set train.nonfinite=skip to skip such updates instead.") from exc
+        finally:
+            if self._pbar is not None:
+                self._pbar.close()
+        return self._finish(stop_reason)
+
+    # ------------------------------------------------------------------ the loop's helpers
+    def _start(self) -> None:
+        counters = self.counters
+        self._start_wall = time.perf_counter() - counters["wall_time"]
+        self._deadline = None if self.minutes is None else time.perf_counter() + 60.0 * self.minutes
+        self._train_env = self._make_train_env()
+        if self.progress:
+            from tqdm import tqdm
+
+            self._pbar = tqdm(total=self.tcfg.total_steps, initial=counters["step"], unit="step", dynamic_ncols=True,
+                              desc=f"{self.config.get('algo', '')}")
+        obs, _ = self._train_env.reset(seed=self.seed + counters["step"])
+        self._new_episode(obs)
+        self._last_return = float("nan")
+        self._last_log_step, self._last_log_time = counters["step"], time.perf_counter()
+
+    def _new_episode(self, obs: Dict[str, np.ndarray]) -> None:
+        self._episode = _Episode(obs, np.zeros(self.action_dim, np.float32))
+
+    def _act(self) -> np.ndarray:
+        """The action at the current observation: random during prefill, else the agent's."""
+        ep = self._episode
+        if self.counters["step"] < self.prefill:
+            ep.agent_state = None
+            return random_actions(self.action_rng, 1, self.action_dim)[0]
+        action, ep.agent_state = self.agent.act({k: v[None] for k, v in ep.obs.items()}, ep.prev_action[None],
+                                                np.array([ep.is_first or ep.agent_state is None]), ep.agent_state,
+                                                explore=True)
+        return action[0]
+
+    def _step(self) -> Optional[_Step]:
+        """Act, step the simulator and learn while it steps; None when the worker failed (it is
+        restarted and the episode dropped)."""
+        t_act = time.perf_counter()
+        action = self._act()
+        act_time = time.perf_counter() - t_act
+        env = self._train_env
+        try:
+            env.step_async(action)
+            update_time = self._learn(self.counters["step"], self._acc)
+            t_env = time.perf_counter()
+            next_obs, reward, terminated, truncated, info = env.step_wait()
+            env_wait = time.perf_counter() - t_env
+        except WorkerError as exc:
+            self._restart_train_env(exc)
+            obs, _ = self._train_env.reset(seed=self.seed + self.counters["step"])
+            self._new_episode(obs)
+            return None
+        self._acc.add({"time/act": act_time, "time/env_wait": env_wait, "time/update_total": update_time})
+        return _Step(action, next_obs, reward, terminated, truncated, info)
+
+    def _store(self, s: _Step) -> None:
+        """The step's replay row, the on-policy agent's record, the episode's sums; one env step more."""
+        ep = self._episode
+        self.replay.add(ep.obs["image"], ep.obs["vector"], s.action, s.info["r_eff"], s.info["r_lane"],
+                        s.info["r_term"], float(s.terminated), float(s.truncated), float(ep.is_first), 0.0)
+        self.agent.record(ep.obs, s.action, s.reward, s.terminated, s.truncated, s.next_obs)
+        ep.stats.add(s.reward, s.info)
+        self.counters["step"] += 1
+        if self._pbar is not None:
+            self._pbar.update(1)
+
+    def _end_episode(self, s: _Step) -> None:
+        """The final-observation row, the episode's metrics, a reset."""
+        zero = np.zeros_like(s.action)
+        self.replay.add(s.next_obs["image"], s.next_obs["vector"], zero, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+        self.counters["episodes"] += 1
+        summary = self._episode.stats.summary()
+        self._last_return = summary["return"]
+        self.logger.log(self.counters["step"], {f"episode/{k}": v for k, v in summary.items()}, "train")
+        obs, _ = self._train_env.reset()
+        self._new_episode(obs)
+
+    def _log_progress(self) -> None:
+        """Every ``log_every`` steps: the mean update metrics and phase times, throughput, counters."""
+        step, counters = self.counters["step"], self.counters
+        if not self.tcfg.log_every or step - self._last_log_step < self.tcfg.log_every:
+            return
+        now = time.perf_counter()
+        metrics = self._acc.pop()
+        metrics.update(steps_per_s=(step - self._last_log_step) / max(now - self._last_log_time, 1e-9),
+                       updates=counters["updates"], episodes=counters["episodes"],
+                       replay_rows=len(self.replay), wall_time=now - self._start_wall)
+        self.logger.log(step, metrics, "train")
+        if self._pbar is not None:
+            self._pbar.set_postfix(sps=f"{metrics['steps_per_s']:.1f}", ret=f"{self._last_return:.1f}",
+                                   upd=counters["updates"])
+        self._last_log_step, self._last_log_time = step, now
+
+    def _evaluate_due(self) -> None:
+        step, tcfg = self.counters["step"], self.tcfg
+        if tcfg.eval_every and step % tcfg.eval_every == 0 and step < tcfg.total_steps:
+            self.logger.log(step, self.evaluate(tcfg.eval_episodes), "eval")
+
+    def _checkpoint_due(self) -> None:
+        if self.tcfg.checkpoint_every and self.counters["step"] % self.tcfg.checkpoint_every == 0:
+            self._checkpoint()
+
+    def _finish(self, stop_reason: str) -> Dict[str, Any]:
+        """The last checkpoint, the final evaluation, the summary file."""
+        tcfg, counters = self.tcfg, self.counters
+        self._checkpoint()
+        self._train_env.close()
+        final_episodes = tcfg.eval_episodes if tcfg.final_eval_episodes is None else tcfg.final_eval_episodes
+        final = self.evaluate(final_episodes) if final_episodes > 0 else {}
+        if final:
+            self.logger.log(counters["step"], final, "eval")
+        from dreamer_sac.utils.machine import machine_description
+
+        result = {"stop_reason": stop_reason, "counters": dict(counters), "final_eval": final,
+                  "machine": machine_description(), "algo": self.config.get("algo"),
+                  "preset": self.config.get("preset"), "seed": self.seed,
+                  "precision": getattr(self.agent, "precision", "fp32"), "precision_requested": tcfg.precision}
+        atomic_write_json(self.files.summary, json_safe(result))
+        return result
 
     # ------------------------------------------------------------------ persistence
     def _checkpoint(self) -> Path:
         """Replay first, then the checkpoint that names how many replay rows belong to it, so a
         kill between the two leaves the previous checkpoint consistent (extra rows are ignored)."""
+        self.counters["wall_time"] = time.perf_counter() - self._start_wall
         self.replay.save(self.files.replay)
         state = {"counters": dict(self.counters), "replay_rows": int(self.replay.total_added),
                  "replay_rng": self.replay.rng_state(), "action_rng": self.action_rng.bit_generator.state,
-                 "config": self.cfg.to_dict()}
+                 "config": self.config}
         return save_checkpoint(self.files.checkpoints, self.counters["step"], {"agent": self.agent},
                                self.agent.optimizers(), self.agent.extra_state(), state,
                                keep=self.tcfg.keep_checkpoints)
-
-    def _restore(self) -> int:
-        ckpt = latest_checkpoint(self.files.checkpoints)
-        if ckpt is None:
-            raise TrainingStopped(f"--resume {self.run_dir}: no checkpoint found under {self.files.checkpoints}")
-        loaded = load_checkpoint(ckpt, {"agent": self.agent}, self.agent.optimizers())
-        state = loaded["state"]
-        self.agent.load_extra_state(loaded["extra_tensors"])
-        self.counters.update(state["counters"])
-        self.replay.load(self.files.replay, upto=int(state["replay_rows"]))
-        self.replay.set_rng_state(state["replay_rng"])
-        self.action_rng.bit_generator.state = state["action_rng"]
-        restore_rng(loaded)
-        self._close_open_episode()
-        return int(loaded["step"])
 
     def _close_open_episode(self) -> None:
         """An episode cut off (by a kill or a dead simulator) ends at its last stored observation:
@@ -123,14 +322,14 @@ class Trainer:
 
     # ------------------------------------------------------------------ environments
     def _make_train_env(self):
-        factory = EnvFactory(self.cfg.env, "train")
+        factory = self.make_env("train")
         if self.tcfg.async_env:
             return EnvWorker(factory, timeout=self.tcfg.env_timeout, name="train-env")
         return LocalEnv(factory)
 
     def _eval_env(self) -> EnvWorker:
         if self._eval_worker is None:
-            self._eval_worker = EnvWorker(EnvFactory(self.cfg.env, "test"), timeout=self.tcfg.env_timeout, name="eval-env")
+            self._eval_worker = EnvWorker(self.make_env("test"), timeout=self.tcfg.env_timeout, name="eval-env")
         return self._eval_worker
 
     def _restart_train_env(self, error: Exception):
@@ -151,7 +350,7 @@ class Trainer:
     def evaluate(self, episodes: int, scenarios: str = "test", video_path: Optional[Path] = None) -> Dict[str, float]:
         """Deterministic policy on ``episodes`` scenarios of the set, in a worker process. A worker
         that dies or hangs is restarted and the evaluation repeated once (counted in the logs)."""
-        worker = self._eval_env() if scenarios == "test" else EnvWorker(EnvFactory(self.cfg.env, scenarios),
+        worker = self._eval_env() if scenarios == "test" else EnvWorker(self.make_env(scenarios),
                                                                        timeout=self.tcfg.env_timeout, name="eval-env")
         try:
             try:
@@ -167,115 +366,7 @@ class Trainer:
                 worker.close()
         return summarize_episodes(stats)
 
-    # ------------------------------------------------------------------ main loop
-    def run(self) -> Dict[str, Any]:
-        tcfg, counters = self.tcfg, self.counters
-        start_wall = time.perf_counter() - counters["wall_time"]
-        deadline = None if self.minutes is None else time.perf_counter() + 60.0 * self.minutes
-        self._train_env = self._make_train_env()
-        env = self._train_env
-        acc = _MeanAccumulator()
-        pbar = None
-        if self.progress:
-            from tqdm import tqdm
-
-            pbar = tqdm(total=tcfg.total_steps, initial=counters["step"], unit="step", dynamic_ncols=True,
-                        desc=f"{self.cfg.algo}")
-        obs, _ = env.reset(seed=self.cfg.seed + counters["step"])
-        is_first, prev_action, agent_state = True, np.zeros(self.cfg.env.action_dim, np.float32), None
-        episode = EpisodeStats()
-        last_return = float("nan")
-        last_log_step, last_log_time = counters["step"], time.perf_counter()
-        stop_reason = "total_steps"
-        try:
-            while counters["step"] < tcfg.total_steps:
-                step = counters["step"]
-                if deadline is not None and time.perf_counter() > deadline:
-                    stop_reason = "minutes"
-                    break
-                # ---- act
-                t_act = time.perf_counter()
-                if step < self.prefill:
-                    action = random_actions(self.action_rng, 1, self.cfg.env.action_dim)[0]
-                    agent_state = None
-                else:
-                    action, agent_state = self.agent.act({k: v[None] for k, v in obs.items()}, prev_action[None],
-                                                         np.array([is_first or agent_state is None]), agent_state,
-                                                         explore=True)
-                    action = action[0]
-                act_time = time.perf_counter() - t_act
-                # ---- step the simulator; learn meanwhile
-                try:
-                    env.step_async(action)
-                    update_time = self._learn(step, acc)
-                    t_env = time.perf_counter()
-                    next_obs, reward, terminated, truncated, info = env.step_wait()
-                    env_wait = time.perf_counter() - t_env
-                except WorkerError as exc:
-                    self._restart_train_env(exc)
-                    obs, _ = env.reset(seed=self.cfg.seed + step)
-                    is_first, prev_action, agent_state, episode = True, np.zeros_like(prev_action), None, EpisodeStats()
-                    continue
-                acc.add({"time/act": act_time, "time/env_wait": env_wait, "time/update_total": update_time})
-                self.replay.add(obs["image"], obs["vector"], action, info["r_eff"], info["r_lane"], info["r_term"],
-                                float(terminated), float(truncated), float(is_first), 0.0)
-                self.agent.record(obs, action, reward, terminated, truncated, next_obs)
-                episode.add(reward, info)
-                counters["step"] = step = step + 1
-                if terminated or truncated:
-                    zero = np.zeros_like(action)
-                    self.replay.add(next_obs["image"], next_obs["vector"], zero, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
-                    counters["episodes"] += 1
-                    summary = episode.summary()
-                    last_return = summary["return"]
-                    self.logger.log(step, {f"episode/{k}": v for k, v in summary.items()}, "train")
-                    obs, _ = env.reset()
-                    is_first, prev_action, agent_state, episode = True, np.zeros_like(prev_action), None, EpisodeStats()
-                else:
-                    obs, is_first, prev_action = next_obs, False, action.astype(np.float32)
-                # ---- bookkeeping
-                if pbar is not None:
-                    pbar.update(1)
-                if tcfg.log_every and step - last_log_step >= tcfg.log_every:
-                    now = time.perf_counter()
-                    metrics = acc.pop()
-                    metrics.update(steps_per_s=(step - last_log_step) / max(now - last_log_time, 1e-9),
-                                   updates=counters["updates"], episodes=counters["episodes"],
-                                   replay_rows=len(self.replay), wall_time=now - start_wall)
-                    self.logger.log(step, metrics, "train")
-                    if pbar is not None:
-                        pbar.set_postfix(sps=f"{metrics['steps_per_s']:.1f}", ret=f"{last_return:.1f}",
-                                         upd=counters["updates"])
-                    last_log_step, last_log_time = step, now
-                if tcfg.eval_every and step % tcfg.eval_every == 0 and step < tcfg.total_steps:
-                    self.logger.log(step, self.evaluate(tcfg.eval_episodes), "eval")
-                if tcfg.checkpoint_every and step % tcfg.checkpoint_every == 0:
-                    counters["wall_time"] = time.perf_counter() - start_wall
-                    self._checkpoint()
-        except NonFiniteError as exc:
-            counters["wall_time"] = time.perf_counter() - start_wall
-            path = self._checkpoint()
-            raise TrainingStopped(f"stopped at env step {counters['step']}: {exc}. The last good state is saved in "
-                                  f"{path}; set train.nonfinite=skip to skip such updates instead.") from exc
-        finally:
-            if pbar is not None:
-                pbar.close()
-        counters["wall_time"] = time.perf_counter() - start_wall
-        self._checkpoint()
-        env.close()
-        final_episodes = tcfg.eval_episodes if tcfg.final_eval_episodes is None else tcfg.final_eval_episodes
-        final = self.evaluate(final_episodes) if final_episodes > 0 else {}
-        if final:
-            self.logger.log(counters["step"], final, "eval")
-        from dreamer_sac.utils.machine import machine_description
-
-        result = {"stop_reason": stop_reason, "counters": dict(counters), "final_eval": final,
-                  "machine": machine_description(), "algo": self.cfg.algo, "preset": self.cfg.preset,
-                  "seed": self.cfg.seed, "precision": getattr(self.agent, "precision", "fp32"),
-                  "precision_requested": self.cfg.train.precision}
-        atomic_write_json(self.files.summary, json_safe(result))
-        return result
-
+    # ------------------------------------------------------------------ learning
     def _learn(self, step: int, acc: _MeanAccumulator) -> float:
         """Run the training iterations due at this env step (``train_ratio`` per step after prefill)."""
         t0 = time.perf_counter()
@@ -318,3 +409,17 @@ class Trainer:
             self._train_env.close()
             self._train_env = None
         self.logger.close()
+
+
+def build_trainer(cfg, agent: Agent, run_dir, progress: bool = True, minutes: Optional[float] = None,
+                  resume: bool = False) -> Trainer:
+    """A :class:`Trainer` for ``cfg`` (a :class:`~dreamer_sac.presets.Config`): the replay sized by
+    ``cfg.train`` for ``cfg.env``'s layout, :class:`~dreamer_sac.envs.workers.EnvFactory` of
+    ``cfg.env``, the run directory's logger; with ``resume``, restored from its newest checkpoint."""
+    env_cfg, tcfg = cfg.env, cfg.train
+    replay = SequenceReplay(tcfg.replay_rows, env_cfg.image_shape, env_cfg.vector_dim, env_cfg.action_dim,
+                            seed=cfg.seed)
+    state = restore_training(run_dir, agent, replay) if resume else None
+    logger = Logger(run_dir, use_tensorboard=tcfg.tensorboard, resume_step=None if state is None else state.step)
+    return Trainer(agent, replay, functools.partial(EnvFactory, env_cfg), logger, tcfg, run_dir=run_dir,
+                   seed=cfg.seed, config=cfg.to_dict(), progress=progress, minutes=minutes, resume=state)

@@ -49,7 +49,7 @@ def child(size: int, steps: int, threads: int, warmup: int):
     from dreamer_sac.agents import make_agent
     from dreamer_sac.envs.driving import MetaDriveCCEnv
     from dreamer_sac.presets import resolve
-    from dreamer_sac.replay import SequenceReplay
+    from dreamer_sac.replay import ReplayRow, SequenceReplay
 
     torch.set_num_threads(threads)
     agents = []
@@ -72,7 +72,8 @@ def child(size: int, steps: int, threads: int, warmup: int):
             action, a["state"] = a["agent"].act({k: v[None] for k, v in obs.items()}, prev[None], np.array([first]),
                                                 a["state"], explore=True)
             t1 = time.perf_counter()
-            a["replay"].add(obs["image"], obs["vector"], action[0], 0.0, 0.0, 0.0, 0.0, 0.0, float(first), 0.0)
+            a["replay"].add(ReplayRow(obs["image"], obs["vector"], action[0], dict.fromkeys(a["replay"].reward_parts, 0.0),
+                                      is_first=first))
             t2 = time.perf_counter()
             if i >= warmup:
                 a["act"].append(t1 - t0)

@@ -32,9 +32,10 @@ above always belongs to the same episode.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
-from typing import Dict
+from dataclasses import dataclass, field, fields
+from typing import Dict, Mapping, Sequence
 
+import numpy as np
 import torch
 
 
@@ -94,6 +95,40 @@ class SequenceBatch:
 
 
 FIELDS = tuple(f.name for f in fields(SequenceBatch))
+
+
+@dataclass
+class ReplayRow:
+    """One replay row, laid out as in the module docstring: the observation seen before acting,
+    the action taken there and what it produced. ``rewards`` maps each reward part (``r_eff``, ...)
+    to its value; a final-observation row (``is_last``, made by :meth:`final`) carries none."""
+
+    image: np.ndarray
+    vector: np.ndarray
+    action: np.ndarray
+    rewards: Mapping[str, float] = field(default_factory=dict)
+    terminated: bool = False
+    truncated: bool = False
+    is_first: bool = False
+    is_last: bool = False
+
+    @classmethod
+    def final(cls, obs: Mapping[str, np.ndarray], action_dim: int) -> "ReplayRow":
+        """The final-observation row of an episode: ``obs``, zero action, no reward, ``is_last``."""
+        return cls(obs["image"], obs["vector"], np.zeros(action_dim, np.float32), is_last=True)
+
+    def columns(self, reward_parts: Sequence[str]) -> Dict[str, object]:
+        """The row as replay columns; every part of ``reward_parts`` must be given (absent ones
+        are 0 on a final-observation row only), and no other."""
+        unknown = [k for k in self.rewards if k not in reward_parts]
+        missing = [] if self.is_last else [k for k in reward_parts if k not in self.rewards]
+        if unknown or missing:
+            raise KeyError(f"replay row rewards: missing {missing}, unknown {unknown}; expected {list(reward_parts)}")
+        out: Dict[str, object] = {"image": self.image, "vector": self.vector, "action": self.action}
+        out.update({k: float(self.rewards.get(k, 0.0)) for k in reward_parts})
+        out.update(terminated=float(self.terminated), truncated=float(self.truncated), is_first=float(self.is_first),
+                   is_last=float(self.is_last))
+        return out
 
 
 def start_mask(batch: SequenceBatch) -> torch.Tensor:

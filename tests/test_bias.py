@@ -10,7 +10,7 @@ import torch
 from dreamer_sac.experiments import bias
 from dreamer_sac.experiments.bias import analyze_model_bias
 from dreamer_sac.presets import resolve
-from dreamer_sac.replay import SequenceReplay
+from dreamer_sac.replay import ReplayRow, SequenceReplay
 from dreamer_sac.world_model.model import WorldModel
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -35,10 +35,14 @@ def fill(replay, lengths, seed=0):
     for e, length in enumerate(lengths):
         for t in range(length + 1):
             last = t == length
-            replay.add(rng.integers(0, 256, (c, h, w), dtype=np.uint8), rng.normal(size=replay.vector_dim).astype(np.float32),
-                       np.zeros(replay.action_dim, np.float32) if last else rng.uniform(-1, 1, replay.action_dim).astype(np.float32),
-                       0.0 if last else e + t / 100.0, 0.0, 0.0, float(t == length - 1 and e % 2 == 0), 0.0,
-                       float(t == 0), float(last))
+            image = rng.integers(0, 256, (c, h, w), dtype=np.uint8)
+            vector = rng.normal(size=replay.vector_dim).astype(np.float32)
+            if last:
+                replay.add(ReplayRow.final({"image": image, "vector": vector}, replay.action_dim))
+                continue
+            action = rng.uniform(-1, 1, replay.action_dim).astype(np.float32)
+            replay.add(ReplayRow(image, vector, action, {"r_eff": e + t / 100.0, "r_lane": 0.0, "r_term": 0.0},
+                                 terminated=t == length - 1 and e % 2 == 0, is_first=t == 0))
     return replay
 
 

@@ -10,7 +10,7 @@ from helpers import tiny_world_model_config
 from dreamer_sac.agents.baselines_config import ModelFreeSACConfig
 from dreamer_sac.agents.config import SACConfig
 from dreamer_sac.agents.model_free_sac import ModelFreeSACAgent
-from dreamer_sac.replay import SequenceReplay
+from dreamer_sac.replay import ReplayRow, SequenceReplay
 from dreamer_sac.training.checkpoint import load_checkpoint, save_checkpoint
 from dreamer_sac.world_model.config import WorldModelConfig
 from dreamer_sac.utils import timing
@@ -37,12 +37,13 @@ def filled_replay(episodes=4, length=8, terminate=True, seed=0) -> SequenceRepla
     for _ in range(episodes):
         for t in range(length):
             last = t == length - 1
-            rep.add(rng.integers(0, 256, IMAGE, dtype=np.uint8), rng.normal(size=VEC).astype(np.float32),
-                    rng.uniform(-1, 1, ACT).astype(np.float32), rng.uniform(), -rng.uniform(),
-                    (-40.0 if last and terminate else 0.0), float(last and terminate), float(last and not terminate),
-                    float(t == 0), 0.0)
-        rep.add(rng.integers(0, 256, IMAGE, dtype=np.uint8), rng.normal(size=VEC).astype(np.float32),
-                np.zeros(ACT, np.float32), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+            image, vector = rng.integers(0, 256, IMAGE, dtype=np.uint8), rng.normal(size=VEC).astype(np.float32)
+            action = rng.uniform(-1, 1, ACT).astype(np.float32)
+            rewards = {"r_eff": rng.uniform(), "r_lane": -rng.uniform(), "r_term": -40.0 if last and terminate else 0.0}
+            rep.add(ReplayRow(image, vector, action, rewards, terminated=last and terminate,
+                              truncated=last and not terminate, is_first=t == 0))
+        final = {"image": rng.integers(0, 256, IMAGE, dtype=np.uint8), "vector": rng.normal(size=VEC).astype(np.float32)}
+        rep.add(ReplayRow.final(final, ACT))
     return rep
 
 

@@ -10,7 +10,7 @@ import torch
 
 import dreamer_sac.replay.persistence as replay_mod
 from dreamer_sac.data import FIELDS
-from dreamer_sac.replay import SequenceReplay
+from dreamer_sac.replay import REWARD_COLUMNS, ReplayRow, SequenceReplay
 
 IMG = (3, 4, 4)
 V, A = 3, 2
@@ -40,6 +40,13 @@ def episode_rows(start_id: int, length: int, terminated: bool = True):
     return cols
 
 
+def _row(cols) -> ReplayRow:
+    """One row's columns (as episode_rows gives them) as a ReplayRow."""
+    return ReplayRow(cols["image"], cols["vector"], cols["action"], {k: cols[k] for k in REWARD_COLUMNS},
+                     terminated=bool(cols["terminated"]), truncated=bool(cols["truncated"]),
+                     is_first=bool(cols["is_first"]), is_last=bool(cols["is_last"]))
+
+
 def fill(buf, n_episodes, length=6, start_id=0):
     sid = start_id
     for e in range(n_episodes):
@@ -60,7 +67,7 @@ def test_add_and_add_batch_agree_and_ring_overwrites_oldest():
     a, b = make(capacity=20), make(capacity=20)
     cols = {k: np.asarray(v) for k, v in episode_rows(0, 29).items()}  # 30 rows > capacity
     for i in range(30):
-        a.add(**{k: v[i] for k, v in cols.items()})
+        a.add(_row({k: v[i] for k, v in cols.items()}))
     b.add_batch(**{k: v[:7] for k, v in cols.items()})
     b.add_batch(**{k: v[7:] for k, v in cols.items()})
     c = make(capacity=20)
@@ -78,9 +85,14 @@ def test_add_validates_shapes_and_dtype():
     buf = make()
     cols = {k: np.asarray(v)[0] for k, v in episode_rows(0, 3).items()}
     with pytest.raises(TypeError, match="uint8"):
-        buf.add(**{**cols, "image": cols["image"].astype(np.float32)})
+        buf.add(_row({**cols, "image": cols["image"].astype(np.float32)}))
     with pytest.raises(ValueError, match="vector"):
-        buf.add(**{**cols, "vector": np.zeros(V + 1)})
+        buf.add(_row({**cols, "vector": np.zeros(V + 1)}))
+    with pytest.raises(KeyError, match=r"missing \['r_term'\]"):
+        buf.add(ReplayRow(cols["image"], cols["vector"], cols["action"], {"r_eff": 1.0, "r_lane": 0.0}))
+    with pytest.raises(KeyError, match=r"unknown \['r_speed'\]"):
+        buf.add(ReplayRow(cols["image"], cols["vector"], cols["action"], {"r_eff": 1.0, "r_lane": 0.0, "r_term": 0.0,
+                                                                          "r_speed": 1.0}))
     with pytest.raises(KeyError, match="missing"):
         buf.add_batch(image=np.zeros((1,) + IMG, np.uint8))
 

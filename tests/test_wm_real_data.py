@@ -6,7 +6,7 @@ import torch
 
 from dreamer_sac.envcheck import lane_follow_action
 from dreamer_sac.envs.config import EnvConfig
-from dreamer_sac.replay import SequenceReplay
+from dreamer_sac.replay import ReplayRow, SequenceReplay
 from dreamer_sac.world_model.config import WorldModelConfig
 from dreamer_sac.world_model.model import WorldModel
 
@@ -20,11 +20,11 @@ def collect(env, replay, steps, rng):
     for _ in range(steps):
         action = np.clip(lane_follow_action(env) + rng.normal(0, 0.2, 2), -1, 1).astype(np.float32)
         nxt, _, term, trunc, info = env.step(action)
-        replay.add(obs["image"], obs["vector"], action, info["r_eff"], info["r_lane"], info["r_term"],
-                   float(term), float(trunc), float(first), 0.0)
+        replay.add(ReplayRow(obs["image"], obs["vector"], action, {k: info[k] for k in replay.reward_parts},
+                             terminated=term, truncated=trunc, is_first=first))
         first = False
         if term or trunc:
-            replay.add(nxt["image"], nxt["vector"], np.zeros(2, np.float32), 0, 0, 0, 0, 0, 0, 1.0)
+            replay.add(ReplayRow.final(nxt, 2))
             obs, _ = env.reset()
             first = True
         else:

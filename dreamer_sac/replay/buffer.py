@@ -23,8 +23,8 @@ from typing import Dict, Optional, Tuple, Union
 import numpy as np
 import torch
 
-from dreamer_sac.data import SequenceBatch
-from dreamer_sac.replay.columns import COLUMNS, SCALAR_COLUMNS
+from dreamer_sac.data import ReplayRow, SequenceBatch
+from dreamer_sac.replay.columns import COLUMNS, REWARD_COLUMNS, SCALAR_COLUMNS
 from dreamer_sac.replay.persistence import ChunkPersistence
 
 
@@ -204,20 +204,19 @@ class SequenceReplay(ChunkPersistence):
         if self._size == 0:
             return
         p = (self._total - 1) % self.capacity
-        for k in ("action", "r_eff", "r_lane", "r_term", "terminated", "truncated"):
+        for k in ("action",) + self.reward_parts + ("terminated", "truncated"):
             self._data[k][p] = 0
         self._data["is_last"][p] = 1.0
         self._trans_cache = (-1, None)
 
-    def add(self, image, vector, action, r_eff, r_lane, r_term, terminated, truncated, is_first, is_last) -> None:
-        """Append one row (see the row layout in :mod:`dreamer_sac.data`)."""
-        cols = self._check_columns(
-            dict(
-                image=image, vector=vector, action=action, r_eff=r_eff, r_lane=r_lane, r_term=r_term,
-                terminated=terminated, truncated=truncated, is_first=is_first, is_last=is_last,
-            ),
-            batched=False,
-        )
+    @property
+    def reward_parts(self) -> Tuple[str, ...]:
+        """The reward parts a row carries (one column each)."""
+        return REWARD_COLUMNS
+
+    def add(self, row: ReplayRow) -> None:
+        """Append one row (a :class:`~dreamer_sac.data.ReplayRow`; layout in :mod:`dreamer_sac.data`)."""
+        cols = self._check_columns(row.columns(self.reward_parts), batched=False)
         p = self._total % self.capacity
         for k in COLUMNS:
             self._data[k][p] = cols[k]

@@ -6,6 +6,7 @@ from typing import Tuple
 
 from dreamer_sac.data import FIELDS
 
-SCALAR_COLUMNS: Tuple[str, ...] = ("r_eff", "r_lane", "r_term", "terminated", "truncated", "is_first", "is_last")
+REWARD_COLUMNS: Tuple[str, ...] = ("r_eff", "r_lane", "r_term")
+SCALAR_COLUMNS: Tuple[str, ...] = REWARD_COLUMNS + ("terminated", "truncated", "is_first", "is_last")
 COLUMNS: Tuple[str, ...] = ("image", "vector", "action") + SCALAR_COLUMNS
 assert set(COLUMNS) == set(FIELDS), "replay columns must match SequenceBatch fields"

@@ -31,6 +31,7 @@ import torch
 from dreamer_sac.agents.base import Agent, random_actions
 from dreamer_sac.envs.config import SCENARIO_SETS
 from dreamer_sac.envs.workers import EnvFactory, EnvWorker, LocalEnv, WorkerError
+from dreamer_sac.data import ReplayRow
 from dreamer_sac.replay import SequenceReplay
 from dreamer_sac.training.checkpoint import latest_checkpoint, load_checkpoint, restore_rng, save_checkpoint
 from dreamer_sac.training.config import TrainConfig
@@ -238,8 +239,9 @@ class Trainer:
     def _store(self, s: _Step) -> None:
         """The step's replay row, the on-policy agent's record, the episode's sums; one env step more."""
         ep = self._episode
-        self.replay.add(ep.obs["image"], ep.obs["vector"], s.action, s.info["r_eff"], s.info["r_lane"],
-                        s.info["r_term"], float(s.terminated), float(s.truncated), float(ep.is_first), 0.0)
+        rewards = {k: s.info[k] for k in self.replay.reward_parts}
+        self.replay.add(ReplayRow(ep.obs["image"], ep.obs["vector"], s.action, rewards, terminated=s.terminated,
+                                  truncated=s.truncated, is_first=ep.is_first))
         self.agent.record(ep.obs, s.action, s.reward, s.terminated, s.truncated, s.next_obs)
         ep.stats.add(s.reward, s.info)
         self.counters["step"] += 1
@@ -248,8 +250,7 @@ class Trainer:
 
     def _end_episode(self, s: _Step) -> None:
         """The final-observation row, the episode's metrics, a reset."""
-        zero = np.zeros_like(s.action)
-        self.replay.add(s.next_obs["image"], s.next_obs["vector"], zero, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+        self.replay.add(ReplayRow.final(s.next_obs, self.action_dim))
         self.counters["episodes"] += 1
         summary = self._episode.stats.summary()
         self._last_return = summary["return"]

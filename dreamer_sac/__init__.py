@@ -171,8 +171,9 @@ def imagine(agent_or_world_model: Any, context: Mapping[str, Any], actions, samp
     observations and the actions between them; ``actions``: (H, 2) from the last context
     observation on. Returns an :class:`~dreamer_sac.experiments.imagination.Imagination`:
     predicted ``image`` (H+1, C, H, W) uint8 / ``vector`` (index 0 = the last context observation,
-    k = after k actions), and per action the predicted ``reward`` (+ ``r_eff``, ``r_lane``,
-    ``r_term``) and continue probability ``cont`` (H,). A leading batch dim is kept if given.
+    k = after k actions), and per action the predicted ``reward`` (+ each reward part the
+    environment declares: ``r_eff``, ``r_lane``, ``r_term`` by default, all in ``parts``) and
+    continue probability ``cont`` (H,). A leading batch dim is kept if given.
     """
     from dreamer_sac.experiments.imagination import imagine as _imagine
 

@@ -32,36 +32,61 @@ above always belongs to the same episode.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
-from typing import Dict, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Dict, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 
+# the declaration of an environment's reward parts (torch-free, so the envs can import it)
+from dreamer_sac.envs.rewards import DEFAULT_REWARD_PARTS, RESERVED_NAMES, RewardPart
 
-@dataclass
+OBSERVATION_FIELDS = ("image", "vector", "action")
+FLAG_FIELDS = ("terminated", "truncated", "is_first", "is_last")
+assert set(OBSERVATION_FIELDS + FLAG_FIELDS) == set(RESERVED_NAMES), "a reward part may not take a column's name"
+DEFAULT_REWARD_NAMES = tuple(p.name for p in DEFAULT_REWARD_PARTS)
+
+
+def reward_names(parts: Sequence) -> Tuple[str, ...]:
+    """Names of reward parts given as RewardPart declarations or names."""
+    return tuple(p.name if isinstance(p, RewardPart) else str(p) for p in parts)
+
+
 class SequenceBatch:
     """B segments of T consecutive replay rows, laid out as in the module docstring.
 
     Shapes: ``image`` (B, T, C, H, W) uint8; ``vector`` (B, T, V) float32; ``action`` (B, T, A);
     every other field (B, T) float32 (flags are 0/1 floats so they can be used as masks).
+    ``rewards`` maps each reward part the environment declares to its (B, T) tensor, in
+    declaration order; a part is also an attribute (``batch.r_eff``). Build it with keywords:
+    every keyword besides the observation and flag fields is a reward part.
     """
 
-    image: torch.Tensor
-    vector: torch.Tensor
-    action: torch.Tensor
-    r_eff: torch.Tensor
-    r_lane: torch.Tensor
-    r_term: torch.Tensor
-    terminated: torch.Tensor
-    truncated: torch.Tensor
-    is_first: torch.Tensor
-    is_last: torch.Tensor
+    def __init__(self, *, image: torch.Tensor, vector: torch.Tensor, action: torch.Tensor, terminated: torch.Tensor,
+                 truncated: torch.Tensor, is_first: torch.Tensor, is_last: torch.Tensor,
+                 rewards: Optional[Mapping[str, torch.Tensor]] = None, **parts: torch.Tensor):
+        self.image, self.vector, self.action = image, vector, action
+        self.terminated, self.truncated, self.is_first, self.is_last = terminated, truncated, is_first, is_last
+        self.rewards: Dict[str, torch.Tensor] = {**(rewards or {}), **parts}
+
+    def __getattr__(self, name: str) -> torch.Tensor:
+        rewards = self.__dict__.get("rewards")
+        if rewards is not None and name in rewards:
+            return rewards[name]
+        raise AttributeError(f"SequenceBatch has no field or reward part {name!r}")
+
+    @property
+    def reward_parts(self) -> Tuple[str, ...]:
+        return tuple(self.rewards)
 
     @property
     def reward(self) -> torch.Tensor:
-        """Total reward R = R_eff + R_lane + R_term (paper Eq. 6)."""
-        return self.r_eff + self.r_lane + self.r_term
+        """Total reward, the sum of the parts (paper Eq. 6: R = R_eff + R_lane + R_term)."""
+        parts = iter(self.rewards.values())
+        total = next(parts)
+        for part in parts:
+            total = total + part
+        return total
 
     @property
     def cont(self) -> torch.Tensor:
@@ -78,10 +103,22 @@ class SequenceBatch:
         return tuple(self.action.shape[:2])
 
     def to(self, device: torch.device | str) -> "SequenceBatch":
-        return SequenceBatch(**{f.name: getattr(self, f.name).to(device, non_blocking=True) for f in fields(self)})
+        return SequenceBatch(**{k: v.to(device, non_blocking=True) for k, v in self.as_dict().items()})
 
     def as_dict(self) -> Dict[str, torch.Tensor]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        """Every column by name: observation fields, reward parts, flags (the replay's column order)."""
+        out = {k: getattr(self, k) for k in OBSERVATION_FIELDS}
+        out.update(self.rewards)
+        out.update({k: getattr(self, k) for k in FLAG_FIELDS})
+        return out
+
+    def replace(self, **changes: torch.Tensor) -> "SequenceBatch":
+        """A copy with some columns (fields or reward parts) replaced."""
+        cols = self.as_dict()
+        unknown = [k for k in changes if k not in cols]
+        if unknown:
+            raise KeyError(f"SequenceBatch.replace: unknown columns {unknown}; columns are {list(cols)}")
+        return SequenceBatch(**{**cols, **changes})
 
     def validate(self) -> None:
         """Shape checks at the module boundary, with messages naming the field."""
@@ -89,12 +126,14 @@ class SequenceBatch:
         assert self.image.dim() == 5 and tuple(self.image.shape[:2]) == (B, T), f"image {tuple(self.image.shape)} vs (B,T)=({B},{T})"
         assert self.image.dtype == torch.uint8, f"image must be uint8, got {self.image.dtype}"
         assert self.vector.dim() == 3 and tuple(self.vector.shape[:2]) == (B, T), f"vector {tuple(self.vector.shape)}"
-        for name in ("r_eff", "r_lane", "r_term", "terminated", "truncated", "is_first", "is_last"):
+        assert self.rewards, "a SequenceBatch needs at least one reward part"
+        for name in self.reward_parts + FLAG_FIELDS:
             t = getattr(self, name)
             assert tuple(t.shape) == (B, T), f"{name} has shape {tuple(t.shape)}, expected ({B}, {T})"
 
 
-FIELDS = tuple(f.name for f in fields(SequenceBatch))
+# the columns of the default layout (the paper's three reward parts)
+FIELDS = OBSERVATION_FIELDS + DEFAULT_REWARD_NAMES + FLAG_FIELDS
 
 
 @dataclass

@@ -401,8 +401,8 @@ def test_loss_keys_scales_and_masking():
         ref = (rec - (bt.image.float() / 255 - 0.5)).pow(2).sum((2, 3, 4)).mean()
     assert torch.allclose(l0["image"], ref, rtol=1e-5)
     # reward / cont losses ignore is_last rows (no transition there)
-    bt2 = dataclasses.replace(bt, r_eff=bt.r_eff + 50.0 * bt.is_last, r_term=bt.r_term + 40.0 * bt.is_last,
-                              terminated=torch.where(bt.is_last.bool(), 1.0, bt.terminated))
+    bt2 = bt.replace(r_eff=bt.r_eff + 50.0 * bt.is_last, r_term=bt.r_term + 40.0 * bt.is_last,
+                    terminated=torch.where(bt.is_last.bool(), 1.0, bt.terminated))
     torch.manual_seed(0)
     l3, _, _ = wm0.loss(bt2)
     for k in ("r_eff", "r_term", "cont"):

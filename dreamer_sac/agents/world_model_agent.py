@@ -59,11 +59,13 @@ class WorldModelAgent(Agent):
     """
 
     def __init__(self, wm_cfg: WorldModelConfig, image_shape, vector_dim: int, action_dim: int, batch_size: int,
-                 seq_len: int, device):
+                 seq_len: int, device, reward_parts=None):
         super().__init__(device)
         self.batch_size, self.seq_len = int(batch_size), int(seq_len)
         self.action_dim = int(action_dim)
-        self.world_model = WorldModel(wm_cfg, tuple(image_shape), vector_dim, action_dim)
+        # one reward head per part the environment declares (None: the paper's three)
+        self.world_model = WorldModel(wm_cfg, tuple(image_shape), vector_dim, action_dim,
+                                      **({} if reward_parts is None else {"reward_parts": reward_parts}))
 
     # ------------------------------------------------------------------ acting
     def policy_act(self, feat: Tensor, deterministic: bool) -> Tensor:

@@ -7,6 +7,8 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Dict, Mapping, Optional, Tuple
 
+from dreamer_sac.envs.kinds import EnvKinds, declared_reward_parts
+
 # Scenario sets: a scenario index is a MetaDrive map seed. The three ranges never overlap, and the
 # `long` set uses a different block sequence, so no map is shared between sets (tested).
 SCENARIO_SETS: Dict[str, Tuple[int, int]] = {
@@ -174,6 +176,9 @@ def check_metadrive_options(options: Mapping[str, Any], defaults: Optional[Mappi
     return out
 
 
+ENV_KINDS = EnvKinds()  # the registered environment kinds, live (dreamer_sac/envs/kinds.py)
+
+
 @dataclass
 class EnvConfig:
     """The driving task. Defaults are the paper's Sec. 4.1 values."""
@@ -181,7 +186,7 @@ class EnvConfig:
     kind: str = field(default="metadrive", metadata={
         "help": "Which environment: the paper's MetaDrive task, or 'fake', a simulator-free straight-road task with the "
                 "same observation/reward/termination contract for tests and learning regression checks (envs/fake.py).",
-        "choices": ["metadrive", "fake"]})
+        "choices": ENV_KINDS})
     map: str = field(default="CC", metadata={"help": "MetaDrive block sequence of the train/test road (BIG_BLOCK_SEQUENCE)."})
     long_map: str = field(
         default="CCCCCCCC",
@@ -211,11 +216,16 @@ class EnvConfig:
         metadata={"help": "Further MetaDrive options passed through to its config, e.g. "
                           "--set env.metadrive.accident_prob=0.5 (checked against MetaDriveEnv.default_config())."})
 
+    @property
+    def reward_parts(self):
+        """The reward parts the environment of ``kind`` declares (:class:`~dreamer_sac.data.RewardPart`)."""
+        return declared_reward_parts(self.kind)
+
     def validate(self) -> None:
         from dreamer_sac.config import ConfigError
 
-        if self.kind not in ("metadrive", "fake"):
-            raise ConfigError(f"env.kind={self.kind!r}: allowed values are 'metadrive', 'fake'")
+        if self.kind not in ENV_KINDS:
+            raise ConfigError(f"env.kind={self.kind!r}: allowed values are {list(ENV_KINDS)} (envs/kinds.py)")
         if self.image_source not in ("topdown", "rgb"):
             raise ConfigError(f"env.image_source={self.image_source!r}: allowed values are 'topdown', 'rgb'")
         for name in ("horizon", "decision_repeat", "image_size", "lidar_rays"):

@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 
 from dreamer_sac.envs.config import SCENARIO_SETS, EnvConfig, ScenarioSet, as_scenario_set, check_metadrive_options
-from dreamer_sac.envs.rewards import RewardParts, efficiency_reward, lane_reward, terminal_reward
+from dreamer_sac.envs.rewards import DEFAULT_REWARD_PARTS, RewardParts, efficiency_reward, lane_reward, terminal_reward
 from dreamer_sac.envs.runtime import quiet_simulator
 
 quiet_simulator()  # before MetaDrive / pygame are imported (lazily, below)
@@ -181,6 +181,9 @@ class MetaDriveCCEnv(gym.Env):
     """
 
     metadata = {"render_modes": ["rgb_array"]}
+    # the reward parts every step's info carries (r_eff, r_lane: MSE heads; r_term: two-hot head);
+    # the replay columns, the world model's reward heads and the evaluation sums follow this
+    reward_parts = DEFAULT_REWARD_PARTS
 
     def __init__(self, config: Optional[EnvConfig] = None, scenarios: "str | ScenarioSet" = "train", **overrides: Any):
         global _METADRIVE_CLASS

@@ -31,6 +31,7 @@ import gymnasium as gym
 import numpy as np
 
 from dreamer_sac.envs.config import EnvConfig, ScenarioSet, as_scenario_set
+from dreamer_sac.envs.rewards import DEFAULT_REWARD_PARTS
 
 __all__ = ["FakeDrivingEnv", "ROAD_LENGTH"]
 
@@ -46,6 +47,9 @@ class FakeDrivingEnv(gym.Env):
     """Simulator-free stand-in with MetaDriveCCEnv's interface; deterministic per (seed, actions)."""
 
     metadata = {"render_modes": ["rgb_array"]}
+    # the reward parts every step's info carries (r_eff, r_lane: MSE heads; r_term: two-hot head);
+    # the replay columns, the world model's reward heads and the evaluation sums follow this
+    reward_parts = DEFAULT_REWARD_PARTS
 
     def __init__(self, config: Optional[EnvConfig] = None, scenarios: "str | ScenarioSet" = "train"):
         cfg = config or EnvConfig()

@@ -9,6 +9,36 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+# the replay's other columns (dreamer_sac/data.py: observation fields and flags)
+RESERVED_NAMES = ("image", "vector", "action", "terminated", "truncated", "is_first", "is_last")
+
+
+@dataclass(frozen=True)
+class RewardPart:
+    """One reward term an environment declares (its ``info`` carries it under ``name`` every step;
+    the class attribute ``reward_parts`` of an env lists them, docs/adding_an_environment.md).
+
+    ``loss``: how the world model's head for it is trained: ``mse`` (one output, squared error) or
+    ``twohot`` (``world_model.reward_bins`` logits, two-hot cross-entropy: for sparse, large
+    values). ``scale``: its loss scale; the paper's three names take theirs from the config
+    (``world_model.reward_eff_scale`` / ``reward_lane_scale`` / ``reward_term_scale``) instead."""
+
+    name: str
+    loss: str = "mse"
+    scale: float = 1.0
+
+    LOSSES = ("mse", "twohot")
+
+    def __post_init__(self):
+        if not (isinstance(self.name, str) and self.name.isidentifier()) or self.name in RESERVED_NAMES:
+            raise ValueError(f"reward part name {self.name!r}: must be an identifier other than {list(RESERVED_NAMES)}")
+        if self.loss not in self.LOSSES:
+            raise ValueError(f"reward part {self.name!r}: loss={self.loss!r}, allowed values are {list(self.LOSSES)}")
+
+
+# the paper's three parts (Eqs. 3-5): R_eff and R_lane dense (MSE heads), R_term sparse and large (two-hot)
+DEFAULT_REWARD_PARTS = (RewardPart("r_eff", "mse"), RewardPart("r_lane", "mse"), RewardPart("r_term", "twohot"))
+
 
 def efficiency_reward(delta_long: float, speed: float, v_max: float, forward: bool, beta_d: float, beta_s: float) -> float:
     """R_eff = beta_d (x_t - x_{t-1}) 1_pos + beta_s (v / v_max) 1_pos   (paper Eq. 3).

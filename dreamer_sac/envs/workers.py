@@ -223,17 +223,16 @@ class LocalEnv:
 
 
 class EnvFactory:
-    """Picklable factory for :class:`~dreamer_sac.envs.driving.MetaDriveCCEnv` (spawn needs pickling)."""
+    """Picklable factory of the environment ``config.kind`` names (envs/kinds.py; spawn needs
+    pickling). The class is looked up here, in the parent process, and pickled by reference, so
+    a kind registered at run time works in a worker process too."""
 
     def __init__(self, config, scenarios="train"):  # a set name or an envs.config.ScenarioSet
+        from dreamer_sac.envs.kinds import env_class
+
         self.config = config
         self.scenarios = scenarios
+        self.env_class = env_class(getattr(config, "kind", "metadrive"))
 
     def __call__(self):
-        if getattr(self.config, "kind", "metadrive") == "fake":
-            from dreamer_sac.envs.fake import FakeDrivingEnv
-
-            return FakeDrivingEnv(self.config, scenarios=self.scenarios)
-        from dreamer_sac.envs.driving import MetaDriveCCEnv
-
-        return MetaDriveCCEnv(self.config, scenarios=self.scenarios)
+        return self.env_class(self.config, scenarios=self.scenarios)

@@ -59,7 +59,7 @@ def _windows(replay, length: int, count: int, seed: int, batch_size: int, device
         keep = torch.nonzero(ok).flatten()[: count - found]
         if keep.numel():
             found += keep.numel()
-            yield type(batch)(**{k: v[keep] for k, v in vars(batch).items()})
+            yield type(batch)(**{k: v[keep] for k, v in batch.as_dict().items()})
         if found >= count:
             return
 

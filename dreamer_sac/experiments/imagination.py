@@ -19,7 +19,7 @@ under given actions, never seeing another observation (DreamerV3's open-loop ``r
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional
 
@@ -58,18 +58,24 @@ class Imagination:
 
     image (N, H+1, C, h, w) uint8: decoded predicted observations (index 0 = the last context
     observation as the model sees it, k = after k imagined steps); vector (N, H+1, V);
-    reward, r_eff, r_lane, r_term, cont (N, H): heads at (s_k, actions[k]);
+    reward, cont (N, H): heads at (s_k, actions[k]); ``parts`` maps every reward part the world
+    model has a head for (r_eff, r_lane, r_term by default) to its prediction (N, H), also readable
+    as an attribute (``imag.r_eff``);
     context_image (N, c, C, h, w) uint8: the context's reconstructions (posterior).
     """
 
     image: np.ndarray
     vector: np.ndarray
     reward: np.ndarray
-    r_eff: np.ndarray
-    r_lane: np.ndarray
-    r_term: np.ndarray
     cont: np.ndarray
     context_image: np.ndarray
+    parts: Dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        parts = self.__dict__.get("parts")
+        if parts is not None and name in parts:
+            return parts[name]
+        raise AttributeError(f"Imagination has no field or reward part {name!r}")
 
 
 def _to_pixels(decoded: torch.Tensor) -> np.ndarray:
@@ -126,13 +132,13 @@ def imagine(agent_or_world_model, context: Mapping[str, Any], actions, sample: b
     out = Imagination(
         image=_to_pixels(decoded["image"]).reshape(n, h + 1, *image.shape[2:]),
         vector=decoded["vector"].float().cpu().numpy().reshape(n, h + 1, -1),
-        reward=heads["reward"].float().cpu().numpy(), r_eff=heads["r_eff"].float().cpu().numpy(),
-        r_lane=heads["r_lane"].float().cpu().numpy(), r_term=heads["r_term"].float().cpu().numpy(),
-        cont=heads["cont"].float().cpu().numpy(),
+        reward=heads["reward"].float().cpu().numpy(), cont=heads["cont"].float().cpu().numpy(),
         context_image=_to_pixels(ctx_decoded["image"]).reshape(n, c, *image.shape[2:]),
+        parts={p.name: heads[p.name].float().cpu().numpy() for p in wm.reward_parts},
     )
     if not batched:
-        out = Imagination(**{k: v[0] for k, v in vars(out).items()})
+        out = Imagination(**{k: ({name: a[0] for name, a in v.items()} if k == "parts" else v[0])
+                             for k, v in vars(out).items()})
     return out
 
 

@@ -18,13 +18,14 @@ Persistence (``save``/``load``/``from_dir``) is :mod:`dreamer_sac.replay.persist
 from __future__ import annotations
 
 import secrets
-from typing import Dict, Optional, Tuple, Union
+from typing import Dict, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
 
 from dreamer_sac.data import ReplayRow, SequenceBatch
-from dreamer_sac.replay.columns import COLUMNS, REWARD_COLUMNS, SCALAR_COLUMNS
+from dreamer_sac.data import FLAG_FIELDS, reward_names
+from dreamer_sac.replay.columns import REWARD_COLUMNS, columns_for
 from dreamer_sac.replay.persistence import ChunkPersistence
 
 
@@ -38,6 +39,8 @@ class SequenceReplay(ChunkPersistence):
         action_dim: length of the float32 action.
         seed: seed of the buffer's own ``numpy.random.Generator`` (PCG64) used for sampling.
         chunk_rows: rows per chunk file written by :meth:`save`.
+        reward_parts: the reward parts a row carries, one float32 column each (names or
+            :class:`~dreamer_sac.data.RewardPart` declarations; default the paper's three).
 
     Not thread-safe: add and sample from one thread (or guard with a lock).
     """
@@ -50,6 +53,7 @@ class SequenceReplay(ChunkPersistence):
         action_dim: int,
         seed: int = 0,
         chunk_rows: int = 1024,
+        reward_parts: Sequence = REWARD_COLUMNS,
     ) -> None:
         if int(capacity) <= 0:
             raise ValueError(f"capacity must be positive, got {capacity}")
@@ -62,17 +66,21 @@ class SequenceReplay(ChunkPersistence):
         self.vector_dim = int(vector_dim)
         self.action_dim = int(action_dim)
         self.chunk_rows = int(chunk_rows)
+        self._reward_parts = reward_names(reward_parts)
+        if not self._reward_parts or len(set(self._reward_parts)) != len(self._reward_parts):
+            raise ValueError(f"reward_parts must be distinct names, at least one, got {list(self._reward_parts)}")
+        self.columns = columns_for(self._reward_parts)
         self._shapes: Dict[str, tuple] = {
             "image": self.image_shape,
             "vector": (self.vector_dim,),
             "action": (self.action_dim,),
-            **{k: () for k in SCALAR_COLUMNS},
+            **{k: () for k in self._reward_parts + FLAG_FIELDS},
         }
-        self._dtypes: Dict[str, np.dtype] = {k: np.dtype(np.float32) for k in COLUMNS}
+        self._dtypes: Dict[str, np.dtype] = {k: np.dtype(np.float32) for k in self.columns}
         self._dtypes["image"] = np.dtype(np.uint8)
         # np.zeros reserves the memory; pages are committed as rows are written.
         self._data: Dict[str, np.ndarray] = {
-            k: np.zeros((self.capacity,) + self._shapes[k], dtype=self._dtypes[k]) for k in COLUMNS
+            k: np.zeros((self.capacity,) + self._shapes[k], dtype=self._dtypes[k]) for k in self.columns
         }
         self._rng = np.random.default_rng(seed)
         self._reset_counters()
@@ -103,14 +111,16 @@ class SequenceReplay(ChunkPersistence):
         return int(sum(a.nbytes for a in self._data.values()))
 
     @staticmethod
-    def bytes_per_row(image_shape: Tuple[int, int, int], vector_dim: int, action_dim: int) -> int:
+    def bytes_per_row(image_shape: Tuple[int, int, int], vector_dim: int, action_dim: int,
+                      reward_parts: Sequence = REWARD_COLUMNS) -> int:
         c, h, w = image_shape
-        return int(c * h * w + 4 * vector_dim + 4 * action_dim + 4 * len(SCALAR_COLUMNS))
+        return int(c * h * w + 4 * vector_dim + 4 * action_dim + 4 * (len(reward_parts) + len(FLAG_FIELDS)))
 
     @staticmethod
-    def estimate_bytes(capacity: int, image_shape: Tuple[int, int, int], vector_dim: int, action_dim: int) -> int:
+    def estimate_bytes(capacity: int, image_shape: Tuple[int, int, int], vector_dim: int, action_dim: int,
+                       reward_parts: Sequence = REWARD_COLUMNS) -> int:
         """Storage bytes of a buffer with this layout (equals ``nbytes`` of such a buffer)."""
-        return int(capacity) * SequenceReplay.bytes_per_row(image_shape, vector_dim, action_dim)
+        return int(capacity) * SequenceReplay.bytes_per_row(image_shape, vector_dim, action_dim, reward_parts)
 
     def __repr__(self) -> str:
         return (
@@ -136,13 +146,13 @@ class SequenceReplay(ChunkPersistence):
 
     # ------------------------------------------------------------------ writing
     def _check_columns(self, columns: Dict[str, object], batched: bool) -> Dict[str, np.ndarray]:
-        missing = [k for k in COLUMNS if k not in columns]
-        unknown = [k for k in columns if k not in COLUMNS]
+        missing = [k for k in self.columns if k not in columns]
+        unknown = [k for k in columns if k not in self.columns]
         if missing or unknown:
-            raise KeyError(f"replay columns: missing {missing}, unknown {unknown}; expected {list(COLUMNS)}")
+            raise KeyError(f"replay columns: missing {missing}, unknown {unknown}; expected {list(self.columns)}")
         out: Dict[str, np.ndarray] = {}
         n = None
-        for k in COLUMNS:
+        for k in self.columns:
             v = columns[k]
             if isinstance(v, torch.Tensor):
                 v = v.detach().cpu().numpy()
@@ -170,7 +180,7 @@ class SequenceReplay(ChunkPersistence):
         n = len(arrays["image"])
         p = start % self.capacity
         first = min(n, self.capacity - p)
-        for k in COLUMNS:
+        for k in self.columns:
             dst, src = self._data[k], arrays[k]
             dst[p : p + first] = src[:first]
             if first < n:
@@ -183,7 +193,7 @@ class SequenceReplay(ChunkPersistence):
         p = start % self.capacity
         first = min(n, self.capacity - p)
         out = {}
-        for k in COLUMNS:
+        for k in self.columns:
             src = self._data[k]
             if first == n:
                 out[k] = src[p : p + n].copy()
@@ -212,13 +222,13 @@ class SequenceReplay(ChunkPersistence):
     @property
     def reward_parts(self) -> Tuple[str, ...]:
         """The reward parts a row carries (one column each)."""
-        return REWARD_COLUMNS
+        return self._reward_parts
 
     def add(self, row: ReplayRow) -> None:
         """Append one row (a :class:`~dreamer_sac.data.ReplayRow`; layout in :mod:`dreamer_sac.data`)."""
         cols = self._check_columns(row.columns(self.reward_parts), batched=False)
         p = self._total % self.capacity
-        for k in COLUMNS:
+        for k in self.columns:
             self._data[k][p] = cols[k]
         self._total += 1
         self._size = min(self._size + 1, self.capacity)
@@ -257,7 +267,7 @@ class SequenceReplay(ChunkPersistence):
         device = torch.device(device)
         pin = device.type == "cuda"
         out = {}
-        for k in COLUMNS:
+        for k in self.columns:
             t = torch.from_numpy(self._data[k][idx])
             if pin:
                 t = t.pin_memory().to(device, non_blocking=True)

@@ -20,7 +20,7 @@ from typing import Dict, Optional, Tuple, Union
 
 import numpy as np
 
-from dreamer_sac.replay.columns import COLUMNS
+from dreamer_sac.replay.columns import reward_parts_of
 from dreamer_sac.utils.atomic import TMP_MARK, atomic_path, atomic_write_json
 
 PathLike = Union[str, os.PathLike]
@@ -98,7 +98,7 @@ class ChunkPersistence:
             "chunk_rows": n,
             "total": self._total,
             "size": self._size,
-            "columns": {k: {"dtype": self._dtypes[k].name, "shape": list(self._shapes[k])} for k in COLUMNS},
+            "columns": {k: {"dtype": self._dtypes[k].name, "shape": list(self._shapes[k])} for k in self.columns},
             "chunks": chunks,
             "rng_state": self.rng_state(),
             "saved_at": time.time(),
@@ -154,7 +154,11 @@ class ChunkPersistence:
 
     def _validate_layout(self, m: dict, where: Path) -> None:
         cols = m["columns"]
-        for k in COLUMNS:
+        saved_parts = reward_parts_of(list(cols))
+        if saved_parts != self.reward_parts:
+            raise ValueError(f"{where}: the replay on disk holds the reward parts {list(saved_parts)} but this buffer "
+                             f"(the environment) declares {list(self.reward_parts)}")
+        for k in self.columns:
             if k not in cols:
                 raise ValueError(f"{where}: column {k!r} missing")
             shape, dtype = tuple(cols[k].get("shape", ())), cols[k].get("dtype")
@@ -174,7 +178,7 @@ class ChunkPersistence:
                 raise ValueError("not an .npz archive")
             with z:
                 out = {}
-                for k in COLUMNS:
+                for k in self.columns:
                     if k not in z.files:
                         raise ValueError(f"column {k!r} missing")
                     arr = z[k]
@@ -239,6 +243,7 @@ class ChunkPersistence:
             action_dim = int(cols["action"]["shape"][0])
         except (KeyError, IndexError, TypeError, ValueError) as e:
             raise ValueError(f"{Path(directory) / MANIFEST_NAME}: corrupt column layout ({e!r})") from None
-        buf = cls(capacity or int(m["capacity"]), image_shape, vector_dim, action_dim, seed=seed, chunk_rows=int(m["chunk_rows"]))
+        buf = cls(capacity or int(m["capacity"]), image_shape, vector_dim, action_dim, seed=seed,
+                  chunk_rows=int(m["chunk_rows"]), reward_parts=reward_parts_of(list(cols)))
         buf.load(directory, upto=upto)
         return buf

@@ -18,6 +18,7 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 
 from dreamer_sac.config import ConfigError, parse_set_args, set_path
+from dreamer_sac.data import DEFAULT_REWARD_NAMES, reward_names
 from dreamer_sac.envs.config import EnvConfig, ScenarioSet, check_block_sequence, check_metadrive_options, parse_seed_range
 
 SECONDS_PER_DECISION = 0.4  # decision_repeat 20 x 0.02 s (metadrive.md)
@@ -26,10 +27,10 @@ SECONDS_PER_DECISION = 0.4  # decision_repeat 20 x 0.02 s (metadrive.md)
 class EpisodeStats:
     """Accumulates one episode from (reward, info) of each step."""
 
-    def __init__(self):
+    def __init__(self, reward_parts: Sequence[str] = DEFAULT_REWARD_NAMES):
         self.ret = 0.0
         self.length = 0
-        self.parts = {"r_eff": 0.0, "r_lane": 0.0, "r_term": 0.0}
+        self.parts = {k: 0.0 for k in reward_parts}  # per-part sums of the episode
         self.info: Dict = {}
 
     def add(self, reward: float, info: Dict) -> None:
@@ -146,15 +147,17 @@ def write_video(frames: List[np.ndarray], path: Path, fps: int = 10, scale: int 
 
 
 def evaluate_policy(agent, env, episodes: int, num_scenarios: int, scenario_offset: int = 0,
-                    video_path: Optional[Path] = None) -> List[Dict[str, float]]:
+                    video_path: Optional[Path] = None,
+                    reward_parts: Sequence = DEFAULT_REWARD_NAMES) -> List[Dict[str, float]]:
     """Run ``episodes`` episodes with the deterministic policy; episode i uses scenario
-    ``(offset + i) mod num_scenarios`` of the env's set, so results are reproducible."""
+    ``(offset + i) mod num_scenarios`` of the env's set, so results are reproducible. Each
+    episode sums every reward part the environment declares (``reward_parts``)."""
     results = []
     action_dim = env.action_space.shape[0]
     for i in range(episodes):
         obs, info = env.reset(options={"scenario": (scenario_offset + i) % num_scenarios})
         state, prev, first = agent.initial_state(1), np.zeros((1, action_dim), np.float32), True
-        stats = EpisodeStats()
+        stats = EpisodeStats(reward_names(reward_parts))
         frames = [topdown_to_rgb(obs["image"])] if (video_path is not None and i == 0) else None
         while True:
             action, state = agent.act({k: v[None] for k, v in obs.items()}, prev, np.array([first]), state, explore=False)
@@ -297,7 +300,8 @@ def evaluate(agent, task: EvalTask, episodes: Optional[int] = None, video_path: 
     t0 = time.perf_counter()
     worker = EnvWorker(EnvFactory(task.env, task.scenarios), timeout=timeout, name=worker_name)
     try:
-        eps = evaluate_policy(agent, worker, n, task.scenarios.num_scenarios, video_path=video_path)
+        eps = evaluate_policy(agent, worker, n, task.scenarios.num_scenarios, video_path=video_path,
+                              reward_parts=task.env.reward_parts)
     finally:
         worker.close()
     return {"task": task.describe(), "summary": summarize_episodes(eps), "episodes": eps,

@@ -21,7 +21,7 @@ import functools
 import math
 import random
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Dict, Mapping, Optional
 
@@ -77,9 +77,9 @@ class _Episode:
 
     obs: Dict[str, np.ndarray]
     prev_action: np.ndarray
+    stats: EpisodeStats
     is_first: bool = True
     agent_state: Any = None
-    stats: EpisodeStats = field(default_factory=EpisodeStats)
 
 
 @dataclass
@@ -202,7 +202,7 @@ class Trainer:
         self._last_log_step, self._last_log_time = counters["step"], time.perf_counter()
 
     def _new_episode(self, obs: Dict[str, np.ndarray]) -> None:
-        self._episode = _Episode(obs, np.zeros(self.action_dim, np.float32))
+        self._episode = _Episode(obs, np.zeros(self.action_dim, np.float32), EpisodeStats(self.replay.reward_parts))
 
     def _act(self) -> np.ndarray:
         """The action at the current observation: random during prefill, else the agent's."""
@@ -355,13 +355,15 @@ class Trainer:
                                                                        timeout=self.tcfg.env_timeout, name="eval-env")
         try:
             try:
-                stats = evaluate_policy(self.agent, worker, episodes, SCENARIO_SETS[scenarios][1], video_path=video_path)
+                stats = evaluate_policy(self.agent, worker, episodes, SCENARIO_SETS[scenarios][1], video_path=video_path,
+                                        reward_parts=self.replay.reward_parts)
             except WorkerError as exc:
                 self.counters["worker_restarts"] += 1
                 print(f"[dreamer-sac] evaluation worker failed ({exc}); restarting it and repeating the evaluation",
                       flush=True)
                 worker.restart()
-                stats = evaluate_policy(self.agent, worker, episodes, SCENARIO_SETS[scenarios][1], video_path=video_path)
+                stats = evaluate_policy(self.agent, worker, episodes, SCENARIO_SETS[scenarios][1], video_path=video_path,
+                                        reward_parts=self.replay.reward_parts)
         finally:
             if scenarios != "test":
                 worker.close()
@@ -415,11 +417,11 @@ class Trainer:
 def build_trainer(cfg, agent: Agent, run_dir, progress: bool = True, minutes: Optional[float] = None,
                   resume: bool = False) -> Trainer:
     """A :class:`Trainer` for ``cfg`` (a :class:`~dreamer_sac.presets.Config`): the replay sized by
-    ``cfg.train`` for ``cfg.env``'s layout, :class:`~dreamer_sac.envs.workers.EnvFactory` of
+    ``cfg.train`` for ``cfg.env``'s layout (one column per reward part the environment declares), :class:`~dreamer_sac.envs.workers.EnvFactory` of
     ``cfg.env``, the run directory's logger; with ``resume``, restored from its newest checkpoint."""
     env_cfg, tcfg = cfg.env, cfg.train
     replay = SequenceReplay(tcfg.replay_rows, env_cfg.image_shape, env_cfg.vector_dim, env_cfg.action_dim,
-                            seed=cfg.seed)
+                            seed=cfg.seed, reward_parts=env_cfg.reward_parts)
     state = restore_training(run_dir, agent, replay) if resume else None
     logger = Logger(run_dir, use_tensorboard=tcfg.tensorboard, resume_step=None if state is None else state.step)
     return Trainer(agent, replay, functools.partial(EnvFactory, env_cfg), logger, tcfg, run_dir=run_dir,

@@ -7,13 +7,13 @@ docs/world_model.md for the layer list, the loss equations and the parameter cou
 from __future__ import annotations
 
 import functools
-from typing import Dict, Iterator, Optional, Tuple
+from typing import Dict, Iterator, Optional, Sequence, Tuple
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..data import SequenceBatch
+from ..data import DEFAULT_REWARD_PARTS, RewardPart, SequenceBatch
 from ..utils.guards import check_finite
 from ..utils.optim import clip_grad_norm
 from ..utils.precision import autocast
@@ -25,10 +25,11 @@ from .rssm import RSSM, RSSMState
 
 __all__ = ["WorldModel", "HEAD_GROUP_MODULES"]
 
-# head group (cfg.grad_heads) -> attribute names of its modules
+# head group (cfg.grad_heads) -> attribute names of its modules, for the default reward parts
+# (a model's own table is WorldModel.head_modules: one "<part>_head" per declared reward part)
 HEAD_GROUP_MODULES: Dict[str, Tuple[str, ...]] = {
     "decoder": ("image_decoder", "vector_decoder"),
-    "reward": ("r_eff_head", "r_lane_head", "r_term_head"),
+    "reward": tuple(f"{p.name}_head" for p in DEFAULT_REWARD_PARTS),
     "cont": ("cont_head",),
 }
 REPRESENTATION_MODULES: Tuple[str, ...] = ("image_encoder", "vector_encoder", "rssm")
@@ -56,13 +57,17 @@ class WorldModel(nn.Module):
         image_shape: (C, H, W) of the uint8 image observation, e.g. (5, 84, 84).
         vector_dim: size of the vector observation (125 in the paper).
         action_dim: size of the continuous action (2).
+        reward_parts: the reward parts the environment declares
+            (:class:`~dreamer_sac.data.RewardPart`; default the paper's three): one head
+            ``<name>_head`` each, an MSE head (1 output) or a two-hot head (``reward_bins``).
     """
 
     # compute precision of the networks, "fp32" or "bf16" (set by the agent from train.precision;
     # see dreamer_sac/utils/precision.py). Parameters, optimiser state and losses are float32 always.
     precision: str = "fp32"
 
-    def __init__(self, cfg: WorldModelConfig, image_shape: Tuple[int, int, int], vector_dim: int, action_dim: int):
+    def __init__(self, cfg: WorldModelConfig, image_shape: Tuple[int, int, int], vector_dim: int, action_dim: int,
+                 reward_parts: Sequence[RewardPart] = DEFAULT_REWARD_PARTS):
         super().__init__()
         cfg.validate()
         self.cfg = cfg
@@ -79,10 +84,17 @@ class WorldModel(nn.Module):
         self.image_decoder = ImageDecoder(Fd, self.image_encoder, cfg.cnn_kernel, cfg.decoder_proj, U)
         self.vector_decoder = VectorDecoder(Fd, self.vector_dim, U, L)
         # reward heads p(r | s_t, a_t) (Sec. 3.3) and continue head p(c | s_t, a_t); zero-init reward outputs
+        # (built in declaration order: the paper's three give the parameter names and the
+        # initialisation order of before, r_eff_head, r_lane_head, r_term_head)
         FA = Fd + self.action_dim
-        self.r_eff_head = MLP(FA, 1, U, L, out_init="zero")
-        self.r_lane_head = MLP(FA, 1, U, L, out_init="zero")
-        self.r_term_head = MLP(FA, cfg.reward_bins, U, L, out_init="zero")
+        self.reward_parts: Tuple[RewardPart, ...] = tuple(reward_parts)
+        if not self.reward_parts or len({p.name for p in self.reward_parts}) != len(self.reward_parts):
+            raise ValueError(f"reward_parts must be distinct, at least one, got {[p.name for p in self.reward_parts]}")
+        for part in self.reward_parts:
+            self.add_module(f"{part.name}_head", MLP(FA, 1 if part.loss == "mse" else cfg.reward_bins, U, L,
+                                                     out_init="zero"))
+        self.head_modules: Dict[str, Tuple[str, ...]] = {
+            **HEAD_GROUP_MODULES, "reward": tuple(f"{p.name}_head" for p in self.reward_parts)}
         self.cont_head = MLP(FA, 1, U, L)
         self.register_buffer("bins", make_bins(cfg.reward_bins, cfg.bins_low, cfg.bins_high), persistent=False)
         # the optimiser is owned here so checkpointing can save self.optimizer.state_dict()
@@ -106,7 +118,7 @@ class WorldModel(nn.Module):
             yield from getattr(self, name).parameters()
 
     def head_parameters(self, group: str) -> Iterator[nn.Parameter]:
-        for name in HEAD_GROUP_MODULES[group]:
+        for name in self.head_modules[group]:
             yield from getattr(self, name).parameters()
 
     def parameter_counts(self) -> Dict[str, int]:
@@ -185,26 +197,41 @@ class WorldModel(nn.Module):
     def _head_input(self, feature: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return torch.cat([feature, action.to(feature.dtype)], -1)
 
+    def _reward_outputs(self, x: torch.Tensor) -> Dict[str, torch.Tensor]:
+        """Each reward head's raw output at head input ``x``: the prediction (mse) or the logits (twohot)."""
+        return {p.name: (getattr(self, f"{p.name}_head")(x).squeeze(-1) if p.loss == "mse"
+                         else getattr(self, f"{p.name}_head")(x)) for p in self.reward_parts}
+
+    def _expected_rewards(self, outputs: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+        """Expected value of each part from :meth:`_reward_outputs` (two-hot logits decoded)."""
+        return {p.name: (outputs[p.name] if p.loss == "mse" else twohot_decode(outputs[p.name], self.bins,
+                                                                                self.cfg.twohot_decode))
+                for p in self.reward_parts}
+
+    @staticmethod
+    def _sum(parts: Dict[str, torch.Tensor]) -> torch.Tensor:
+        values = iter(parts.values())
+        total = next(values)
+        for v in values:
+            total = total + v
+        return total
+
     @_mixed_precision
     def heads(self, feature: torch.Tensor, action: torch.Tensor) -> Dict[str, torch.Tensor]:
-        """Expected r_eff, r_lane, r_term (two-hot decoded), their sum 'reward', and the
+        """Expected value of every reward part (two-hot ones decoded), their sum 'reward', and the
         continue probability 'cont'; each of shape feature.shape[:-1]."""
         x = self._head_input(feature, action)
-        out = {
-            "r_eff": self.r_eff_head(x).squeeze(-1),
-            "r_lane": self.r_lane_head(x).squeeze(-1),
-            "r_term": twohot_decode(self.r_term_head(x), self.bins, self.cfg.twohot_decode),
-            "cont": torch.sigmoid(self.cont_head(x).squeeze(-1)),
-        }
-        out["reward"] = out["r_eff"] + out["r_lane"] + out["r_term"]
+        out = self._expected_rewards(self._reward_outputs(x))
+        rewards = dict(out)
+        out["cont"] = torch.sigmoid(self.cont_head(x).squeeze(-1))
+        out["reward"] = self._sum(rewards)
         return out
 
     @_mixed_precision
     def reward(self, feature: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Total predicted reward E[R_eff] + E[R_lane] + E[R_term] (paper Eq. 6)."""
-        x = self._head_input(feature, action)
-        return (self.r_eff_head(x).squeeze(-1) + self.r_lane_head(x).squeeze(-1)
-                + twohot_decode(self.r_term_head(x), self.bins, self.cfg.twohot_decode))
+        """Total predicted reward, the sum of the parts' expectations (paper Eq. 6:
+        E[R_eff] + E[R_lane] + E[R_term])."""
+        return self._sum(self._expected_rewards(self._reward_outputs(self._head_input(feature, action))))
 
     @_mixed_precision
     def cont(self, feature: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -250,13 +277,14 @@ class WorldModel(nn.Module):
         def masked_mean(x: torch.Tensor) -> torch.Tensor:
             return (x * mask).sum() / denom
 
-        xr = self._head_input(inp["reward"], b.action)
-        eff_pred = self.r_eff_head(xr).squeeze(-1)
-        lane_pred = self.r_lane_head(xr).squeeze(-1)
-        raw["r_eff"] = masked_mean((eff_pred - b.r_eff).pow(2))
-        raw["r_lane"] = masked_mean((lane_pred - b.r_lane).pow(2))
-        term_logits = self.r_term_head(xr)
-        raw["r_term"] = masked_mean(twohot_cross_entropy(term_logits, b.r_term, self.bins, cfg.twohot_decode))
+        # one loss per declared reward part: MSE, or two-hot cross-entropy (paper Eq. 16 for the three)
+        reward_out = self._reward_outputs(self._head_input(inp["reward"], b.action))
+        for p in self.reward_parts:
+            if p.loss == "mse":
+                raw[p.name] = masked_mean((reward_out[p.name] - b.rewards[p.name]).pow(2))
+            else:
+                raw[p.name] = masked_mean(twohot_cross_entropy(reward_out[p.name], b.rewards[p.name], self.bins,
+                                                               cfg.twohot_decode))
         cont_logit = self.cont_head(self._head_input(inp["cont"], b.action)).squeeze(-1)
         cont_target = b.cont
         raw["cont"] = masked_mean(F.binary_cross_entropy_with_logits(cont_logit, cont_target, reduction="none"))
@@ -267,7 +295,7 @@ class WorldModel(nn.Module):
         raw["kl_rep"] = torch.clamp(kl_rep, min=cfg.free_nats).mean()
 
         # the ONE place where scales are applied and the total is formed
-        scales = cfg.loss_scales
+        scales = {**{p.name: p.scale for p in self.reward_parts}, **cfg.loss_scales}
         losses = {k: scales[k] * v for k, v in raw.items()}
         losses["total"] = torch.stack(list(losses.values())).sum()
 
@@ -276,7 +304,7 @@ class WorldModel(nn.Module):
             mt["kl"] = kl_rep.detach().mean()
             mt["post_entropy"] = self.rssm.entropy(post).mean()
             mt["prior_entropy"] = self.rssm.entropy(prior).mean()
-            r_pred = eff_pred + lane_pred + twohot_decode(term_logits, self.bins, self.cfg.twohot_decode)
+            r_pred = self._sum(self._expected_rewards(reward_out))
             mt["reward_mae"] = masked_mean((r_pred - b.reward).abs())
             mt["cont_acc"] = masked_mean(((cont_logit > 0).float() == cont_target).float())
         return losses, post, mt
@@ -291,8 +319,8 @@ class WorldModel(nn.Module):
     def loss(self, batch: SequenceBatch, sample: bool = True) -> Tuple[Dict[str, torch.Tensor], RSSMState, Dict[str, float]]:
         """World-model losses on a (B, T) SequenceBatch.
 
-        Returns ``(losses, posterior, metrics)``: ``losses`` maps image, vector, r_eff, r_lane,
-        r_term, cont, kl_dyn, kl_rep (each already multiplied by its config scale) and total
+        Returns ``(losses, posterior, metrics)``: ``losses`` maps image, vector, each reward part
+        (r_eff, r_lane, r_term by default), cont, kl_dyn, kl_rep (each already multiplied by its config scale) and total
         (their sum) to scalar tensors; ``posterior`` has batch shape (B, T) (not detached);
         ``metrics`` are python floats.
         """

@@ -160,5 +160,54 @@ def describe_fields(cls, prefix: str = "") -> List[str]:
         help_text = f.metadata.get("help", "")
         choices = f.metadata.get("choices")
         extra = f" choices={list(choices)}" if choices else ""
+        if f.metadata.get("range"):
+            extra += f" range: {f.metadata['range']}"
         lines.append(f"{prefix}{f.name} = {value!r}  {help_text}{extra}")
     return lines
+
+
+# ----------------------------------------------------------------------------- validation
+def _in_range(value: Any, spec: str) -> bool:
+    """Whether ``value`` satisfies ``spec``: a comparison (``">= 1"``, ``"> 0"``, ``"<= 1"``) or an
+    interval (``"[0, 1]"``, ``"(0, 1]"``, ``"[0, 1)"``, ``"(0, 1)"``)."""
+    spec = spec.strip()
+    for op in (">=", "<=", ">", "<"):
+        if spec.startswith(op):
+            bound = float(spec[len(op):])
+            return {">=": value >= bound, "<=": value <= bound, ">": value > bound, "<": value < bound}[op]
+    if spec[0] in "[(" and spec[-1] in "])":
+        low, high = (float(x) for x in spec[1:-1].split(","))
+        above = value >= low if spec[0] == "[" else value > low
+        below = value <= high if spec[-1] == "]" else value < high
+        return above and below
+    raise ValueError(f"bad range spec {spec!r}")
+
+
+def check_fields(cfg: Any, prefix: str = "") -> None:
+    """Check every field of the dataclass ``cfg`` against its metadata, the one validation style
+    of the config blocks; the first violation is a one-line :class:`ConfigError` naming the field
+    (``<prefix>.<field>``, default the block's ``CONFIG_BLOCK`` or class name) and what is allowed.
+
+    Metadata keys: ``choices`` (the allowed values; with ``"multiple": True`` the value is a
+    sequence that must be a subset of them without repeats) and ``range`` (a comparison such as
+    ``">= 1"`` / ``"> 0"`` or an interval such as ``"(0, 1]"``). ``None`` passes a range (an
+    optional field). Checks that relate two fields stay in the block's ``validate``.
+    """
+    prefix = prefix or getattr(cfg, "CONFIG_BLOCK", type(cfg).__name__)
+    for f in fields(cfg):
+        value, where = getattr(cfg, f.name), f"{prefix}.{f.name}"
+        choices = f.metadata.get("choices")
+        if choices is not None:
+            if f.metadata.get("multiple"):
+                if not isinstance(value, (list, tuple)) or any(v not in choices for v in value) \
+                        or len(set(value)) != len(value):
+                    raise ConfigError(f"{where}={value!r}: allowed values are subsets (no repeats) of {list(choices)}")
+            elif value not in choices:
+                raise ConfigError(f"{where}={value!r}: allowed values are {list(choices)}")
+        spec = f.metadata.get("range")
+        if spec is not None and value is not None:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"{where}={value!r}: expected a number {spec}")
+            if not _in_range(value, spec):
+                what = spec if spec[0] in "<>" else f"in {spec}"
+                raise ConfigError(f"{where}={value!r}: must be {what}")

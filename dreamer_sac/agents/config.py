@@ -7,59 +7,42 @@ Every field carries ``metadata["help"]``; closed sets also carry ``metadata["cho
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Optional
 
-
-def _check_choices(cfg) -> None:
-    for f in fields(cfg):
-        choices = f.metadata.get("choices")
-        if choices is not None and getattr(cfg, f.name) not in choices:
-            raise ValueError(f"{type(cfg).__name__}.{f.name} must be one of {list(choices)}, got {getattr(cfg, f.name)!r}")
-
-
-def _require(cond: bool, cfg, name: str, what: str) -> None:
-    if not cond:
-        raise ValueError(f"{type(cfg).__name__}.{name} {what}, got {getattr(cfg, name)!r}")
+from dreamer_sac.config import ConfigError, check_fields
 
 
 @dataclass
 class SACConfig:
     """Soft Actor-Critic on feature vectors (shared by Dreamer-SAC and the model-free SAC baseline)."""
 
-    actor_lr: float = field(default=3e-4, metadata={"help": "Adam learning rate of the actor (paper: 3e-4)."})
-    critic_lr: float = field(default=3e-4, metadata={"help": "Adam learning rate of the twin critics and of extra_critic_params (paper: 3e-4)."})
-    alpha_lr: float = field(default=3e-4, metadata={"help": "Adam learning rate of log(alpha) (not in paper; Haarnoja et al. 2018b default 3e-4)."})
-    gamma: float = field(default=0.99, metadata={"help": "Discount factor (paper: 0.99)."})
-    tau: float = field(default=0.005, metadata={"help": "Polyak coefficient of the target critics: target <- (1-tau) target + tau online (paper: 0.005)."})
+    actor_lr: float = field(default=3e-4, metadata={"range": "> 0", "help": "Adam learning rate of the actor (paper: 3e-4)."})
+    critic_lr: float = field(default=3e-4, metadata={"range": "> 0", "help": "Adam learning rate of the twin critics and of extra_critic_params (paper: 3e-4)."})
+    alpha_lr: float = field(default=3e-4, metadata={"range": "> 0", "help": "Adam learning rate of log(alpha) (not in paper; Haarnoja et al. 2018b default 3e-4)."})
+    gamma: float = field(default=0.99, metadata={"range": "(0, 1]", "help": "Discount factor (paper: 0.99)."})
+    tau: float = field(default=0.005, metadata={"range": "(0, 1]", "help": "Polyak coefficient of the target critics: target <- (1-tau) target + tau online (paper: 0.005)."})
     target_entropy: Optional[float] = field(
-        default=-2.0, metadata={"help": "Target policy entropy for the alpha update (paper: -2); None means -action_dim."}
+        default=-2.0, metadata={"range": "(-inf, inf)", "help": "Target policy entropy for the alpha update (paper: -2); None means -action_dim."}
     )
-    init_alpha: float = field(default=1.0, metadata={"help": "Initial entropy coefficient, i.e. log_alpha = log(init_alpha) (not in paper; 1.0 = log_alpha 0)."})
-    units: int = field(default=256, metadata={"help": "Hidden units per layer of actor and critics (paper: 256)."})
-    layers: int = field(default=2, metadata={"help": "Hidden layers (Linear-LayerNorm-SiLU) of actor and critics (paper: 2)."})
+    init_alpha: float = field(default=1.0, metadata={"range": "> 0", "help": "Initial entropy coefficient, i.e. log_alpha = log(init_alpha) (not in paper; 1.0 = log_alpha 0)."})
+    units: int = field(default=256, metadata={"range": ">= 1", "help": "Hidden units per layer of actor and critics (paper: 256)."})
+    layers: int = field(default=2, metadata={"range": ">= 1", "help": "Hidden layers (Linear-LayerNorm-SiLU) of actor and critics (paper: 2)."})
     log_std_min: float = field(default=-5.0, metadata={"help": "Lower bound of the actor's pre-tanh log std (not in paper; common SAC value)."})
     log_std_max: float = field(default=2.0, metadata={"help": "Upper bound of the actor's pre-tanh log std (not in paper; common SAC value)."})
-    grad_clip: float = field(default=100.0, metadata={"help": "Global gradient-norm clip per optimiser, 0 = off (not in paper; DreamerV3 value 100)."})
-    adam_eps: float = field(default=1e-8, metadata={"help": "Adam epsilon of all three optimisers (not in paper; PyTorch default)."})
+    grad_clip: float = field(default=100.0, metadata={"range": ">= 0", "help": "Global gradient-norm clip per optimiser, 0 = off (not in paper; DreamerV3 value 100)."})
+    adam_eps: float = field(default=1e-8, metadata={"range": "> 0", "help": "Adam epsilon of all three optimisers (not in paper; PyTorch default)."})
 
     def resolved_target_entropy(self, action_dim: int) -> float:
         """``target_entropy``, or ``-action_dim`` when it is None."""
         return float(-action_dim) if self.target_entropy is None else float(self.target_entropy)
 
+    CONFIG_BLOCK = "sac"  # the name check_fields gives the fields in its messages
+
     def validate(self) -> "SACConfig":
-        _check_choices(self)
-        for name in ("actor_lr", "critic_lr", "alpha_lr", "adam_eps", "init_alpha"):
-            _require(getattr(self, name) > 0, self, name, "must be > 0")
-        _require(0.0 < self.gamma <= 1.0, self, "gamma", "must be in (0, 1]")
-        _require(0.0 < self.tau <= 1.0, self, "tau", "must be in (0, 1]")
-        _require(self.units >= 1, self, "units", "must be >= 1")
-        _require(self.layers >= 1, self, "layers", "must be >= 1")
-        _require(self.grad_clip >= 0, self, "grad_clip", "must be >= 0 (0 = off)")
-        _require(self.log_std_min < self.log_std_max, self, "log_std_min", f"must be < log_std_max={self.log_std_max}")
-        if self.target_entropy is not None:
-            _require(math.isfinite(self.target_entropy), self, "target_entropy", "must be finite or None")
+        check_fields(self)  # target_entropy's range "(-inf, inf)": finite (or None)
+        if not self.log_std_min < self.log_std_max:
+            raise ConfigError(f"sac.log_std_min={self.log_std_min!r}: must be < sac.log_std_max={self.log_std_max!r}")
         return self
 
 
@@ -67,7 +50,7 @@ class SACConfig:
 class DreamerSACConfig:
     """How SAC is fed in Dreamer-SAC: real one-step transitions plus H-step imagined rollouts."""
 
-    horizon: int = field(default=5, metadata={"help": "Imagination horizon H per posterior state (paper: 5); 0 = real transitions only."})
+    horizon: int = field(default=5, metadata={"range": ">= 0", "help": "Imagination horizon H per posterior state (paper: 5); 0 = real transitions only."})
     use_real: bool = field(
         default=True, metadata={"help": "Train SAC on real replay transitions too (paper: True); False = imagined only (ablations A1, A4)."}
     )
@@ -89,9 +72,10 @@ class DreamerSACConfig:
                           "'reach' = prod_{j<k} c_j, the predicted probability that it is reached (DreamerV3-style).",
                   "choices": ("none", "reach")})
 
+    CONFIG_BLOCK = "dreamer_sac"  # the name check_fields gives the fields in its messages
+
     def validate(self) -> "DreamerSACConfig":
-        _check_choices(self)
-        _require(isinstance(self.horizon, int) and self.horizon >= 0, self, "horizon", "must be an int >= 0")
+        check_fields(self)
         if self.horizon == 0 and not self.use_real:
-            raise ValueError("DreamerSACConfig.horizon == 0 with use_real=False leaves no data for SAC")
+            raise ConfigError("dreamer_sac.horizon=0 with dreamer_sac.use_real=False: leaves no data for SAC")
         return self

@@ -198,12 +198,7 @@ class DreamerV3Agent(WorldModelAgent):
 
     def __init__(self, wm_cfg: WorldModelConfig, cfg: DreamerV3Config, image_shape, vector_dim: int,
                  action_dim: int, batch_size: int, seq_len: int, device, reward_parts=None):
-        cfg.validate()
-        if cfg.critic_bins < 2 or cfg.units < 1 or cfg.layers < 0:
-            from dreamer_sac.config import ConfigError
-
-            raise ConfigError(f"dreamerv3: need critic_bins >= 2, units >= 1, layers >= 0 "
-                              f"(got {cfg.critic_bins}, {cfg.units}, {cfg.layers})")
+        cfg.validate()  # (critic_bins >= 2, units >= 1, layers >= 0 among the fields' ranges)
         super().__init__(wm_cfg, image_shape, vector_dim, action_dim, batch_size, seq_len, device, reward_parts)
         self.cfg = cfg
         F = self.world_model.feature_dim

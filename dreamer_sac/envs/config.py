@@ -192,19 +192,19 @@ class EnvConfig:
         default="CCCCCCCC",
         metadata={"help": "Block sequence of the `long` scenario set (~3x the CC route; see docs/environment.md)."},
     )
-    traffic_density: float = field(default=0.1, metadata={"help": "MetaDrive traffic density (vehicles per lane-metre scale)."})
-    horizon: int = field(default=300, metadata={"help": "Decisions per episode before truncation (a time limit, not a termination)."})
-    decision_repeat: int = field(default=20, metadata={"help": "Physics frames per decision (0.02 s each)."})
+    traffic_density: float = field(default=0.1, metadata={"range": "[0, 1]", "help": "MetaDrive traffic density (vehicles per lane-metre scale)."})
+    horizon: int = field(default=300, metadata={"range": ">= 1", "help": "Decisions per episode before truncation (a time limit, not a termination)."})
+    decision_repeat: int = field(default=20, metadata={"range": ">= 1", "help": "Physics frames per decision (0.02 s each)."})
     image_source: str = field(
         default="topdown",
         metadata={"help": "Image modality: ego-centred top-down semantic view (CPU, offline) or front RGB camera (assets+GPU).",
                   "choices": ["topdown", "rgb"]},
     )
-    image_size: int = field(default=84, metadata={"help": "Square image side in pixels."})
-    topdown_range: float = field(default=30.0, metadata={"help": "Half-width in metres of the top-down view (view is 2x this wide)."})
-    lidar_rays: int = field(default=120, metadata={"help": "Number of LiDAR rays in the vector observation."})
-    lidar_range: float = field(default=50.0, metadata={"help": "LiDAR range in metres; ray value = distance / range."})
-    yaw_rate_scale: float = field(default=1.0, metadata={"help": "Yaw rate (rad/s) that maps to 1.0 in the vector (clipped to [-1, 1])."})
+    image_size: int = field(default=84, metadata={"range": ">= 16", "help": "Square image side in pixels."})
+    topdown_range: float = field(default=30.0, metadata={"range": "> 0", "help": "Half-width in metres of the top-down view (view is 2x this wide)."})
+    lidar_rays: int = field(default=120, metadata={"range": ">= 1", "help": "Number of LiDAR rays in the vector observation."})
+    lidar_range: float = field(default=50.0, metadata={"range": "> 0", "help": "LiDAR range in metres; ray value = distance / range."})
+    yaw_rate_scale: float = field(default=1.0, metadata={"range": "> 0", "help": "Yaw rate (rad/s) that maps to 1.0 in the vector (clipped to [-1, 1])."})
     beta_d: float = field(default=1.0, metadata={"help": "R_eff weight of longitudinal progress (paper Eq. 3)."})
     beta_s: float = field(default=0.1, metadata={"help": "R_eff weight of speed / v_max (paper Eq. 3)."})
     beta_c: float = field(default=1.0, metadata={"help": "R_lane weight of |lateral offset| / lane width (paper Eq. 4)."})
@@ -221,20 +221,12 @@ class EnvConfig:
         """The reward parts the environment of ``kind`` declares (:class:`~dreamer_sac.data.RewardPart`)."""
         return declared_reward_parts(self.kind)
 
-    def validate(self) -> None:
-        from dreamer_sac.config import ConfigError
+    CONFIG_BLOCK = "env"  # the name check_fields gives the fields in its messages
 
-        if self.kind not in ENV_KINDS:
-            raise ConfigError(f"env.kind={self.kind!r}: allowed values are {list(ENV_KINDS)} (envs/kinds.py)")
-        if self.image_source not in ("topdown", "rgb"):
-            raise ConfigError(f"env.image_source={self.image_source!r}: allowed values are 'topdown', 'rgb'")
-        for name in ("horizon", "decision_repeat", "image_size", "lidar_rays"):
-            if getattr(self, name) <= 0:
-                raise ConfigError(f"env.{name}={getattr(self, name)!r}: must be a positive integer")
-        if self.image_size < 16:
-            raise ConfigError(f"env.image_size={self.image_size}: must be at least 16 pixels")
-        if not (0.0 <= self.traffic_density <= 1.0):
-            raise ConfigError(f"env.traffic_density={self.traffic_density}: must lie in [0, 1]")
+    def validate(self) -> None:
+        from dreamer_sac.config import ConfigError, check_fields
+
+        check_fields(self)  # choices (env.kind: the registered kinds) and ranges of the fields' metadata
         for name in ("map", "long_map"):
             check_block_sequence(getattr(self, name), f"env.{name}")
         if isinstance(self.metadrive, str):  # a whole dict given as JSON on the command line
@@ -248,8 +240,6 @@ class EnvConfig:
         for key in self.metadrive:
             if key in MANAGED_METADRIVE_KEYS:
                 raise ConfigError(f"env.metadrive.{key}: set by this package; use {MANAGED_METADRIVE_KEYS[key]} instead")
-        if self.lidar_range <= 0 or self.topdown_range <= 0 or self.yaw_rate_scale <= 0:
-            raise ConfigError("env.lidar_range, env.topdown_range and env.yaw_rate_scale must be positive")
 
     @property
     def image_channels(self) -> int:

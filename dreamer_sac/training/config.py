@@ -8,27 +8,27 @@ from typing import Optional
 
 @dataclass
 class TrainConfig:
-    total_steps: int = field(default=40_000, metadata={"help": "Environment steps to train for (paper: 40,000)."})
-    prefill: int = field(default=1_000, metadata={"help": "Random-action env steps before learning starts (not in paper)."})
+    total_steps: int = field(default=40_000, metadata={"range": ">= 1", "help": "Environment steps to train for (paper: 40,000)."})
+    prefill: int = field(default=1_000, metadata={"range": ">= 0", "help": "Random-action env steps before learning starts (not in paper)."})
     train_ratio: float = field(
-        default=1.0, metadata={"help": "Training iterations per env step after prefill (paper: 1, Algorithm 1). "
+        default=1.0, metadata={"range": "> 0", "help": "Training iterations per env step after prefill (paper: 1, Algorithm 1). "
                                        "0.25 = one iteration every 4 steps; 2 = two per step."})
-    batch_size: int = field(default=16, metadata={"help": "Replay segments per iteration B (paper: 16)."})
-    seq_len: int = field(default=32, metadata={"help": "Segment length T (paper: 32)."})
+    batch_size: int = field(default=16, metadata={"range": ">= 1", "help": "Replay segments per iteration B (paper: 16)."})
+    seq_len: int = field(default=32, metadata={"range": ">= 2", "help": "Segment length T (paper: 32)."})
     replay_capacity: Optional[int] = field(
         default=None, metadata={"help": "Replay rows; None = total_steps plus room for one final-observation row per episode."})
-    eval_every: int = field(default=5_000, metadata={"help": "Env steps between evaluations on the test scenarios (0 = only at the end)."})
-    eval_episodes: int = field(default=50, metadata={"help": "Episodes per evaluation (paper: 50 test scenarios)."})
-    final_eval_episodes: Optional[int] = field(default=None, metadata={"help": "Episodes of the final evaluation (None = eval_episodes, 0 = none)."})
-    checkpoint_every: int = field(default=5_000, metadata={"help": "Env steps between checkpoints (0 = only at the end)."})
-    keep_checkpoints: int = field(default=2, metadata={"help": "Checkpoints kept on disk (oldest deleted)."})
-    log_every: int = field(default=500, metadata={"help": "Env steps between train/ metric lines."})
+    eval_every: int = field(default=5_000, metadata={"range": ">= 0", "help": "Env steps between evaluations on the test scenarios (0 = only at the end)."})
+    eval_episodes: int = field(default=50, metadata={"range": ">= 1", "help": "Episodes per evaluation (paper: 50 test scenarios)."})
+    final_eval_episodes: Optional[int] = field(default=None, metadata={"range": ">= 0", "help": "Episodes of the final evaluation (None = eval_episodes, 0 = none)."})
+    checkpoint_every: int = field(default=5_000, metadata={"range": ">= 0", "help": "Env steps between checkpoints (0 = only at the end)."})
+    keep_checkpoints: int = field(default=2, metadata={"range": ">= 1", "help": "Checkpoints kept on disk (oldest deleted)."})
+    log_every: int = field(default=500, metadata={"range": ">= 0", "help": "Env steps between train/ metric lines."})
     async_env: bool = field(default=True, metadata={"help": "Step the simulator in a worker process while the learner updates."})
     env_timeout: float = field(default=120.0, metadata={"help": "Seconds before a silent simulator worker counts as hung and is restarted."})
     max_worker_restarts: int = field(default=20, metadata={"help": "Give up after this many simulator worker restarts."})
     nonfinite: str = field(default="stop", metadata={"help": "On a NaN/inf loss or gradient: save the last good state and stop, or skip the update.",
                                                      "choices": ["stop", "skip"]})
-    threads: int = field(default=0, metadata={"help": "torch CPU threads; 0 = auto: one thread when the simulator runs in "
+    threads: int = field(default=0, metadata={"range": ">= 0", "help": "torch CPU threads; 0 = auto: one thread when the simulator runs in "
                                                       "its own worker (async_env), else all cores. Two threads fighting "
                                                       "the simulator for 2 cores made updates ~10x slower."})
     precision: str = field(default="auto", metadata={
@@ -55,26 +55,11 @@ class TrainConfig:
             return self.replay_capacity
         return self.total_steps + max(1_000, self.total_steps // 5)
 
-    def validate(self) -> None:
-        from dreamer_sac.config import ConfigError
+    CONFIG_BLOCK = "train"  # the name check_fields gives the fields in its messages
 
-        for name in ("total_steps", "batch_size", "seq_len", "eval_episodes"):
-            if getattr(self, name) <= 0:
-                raise ConfigError(f"train.{name}={getattr(self, name)!r}: must be a positive integer")
-        for name in ("prefill", "eval_every", "checkpoint_every", "log_every", "threads"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"train.{name}={getattr(self, name)!r}: must be >= 0")
-        if self.train_ratio <= 0:
-            raise ConfigError(f"train.train_ratio={self.train_ratio}: must be > 0")
-        if self.seq_len < 2:
-            raise ConfigError(f"train.seq_len={self.seq_len}: must be >= 2 (a real transition needs two rows)")
+    def validate(self) -> None:
+        from dreamer_sac.config import ConfigError, check_fields
+
+        check_fields(self)  # choices and ranges of the fields' metadata (seq_len >= 2: a real transition needs two rows)
         if self.replay_capacity is not None and self.replay_capacity < self.seq_len * 2:
             raise ConfigError(f"train.replay_capacity={self.replay_capacity}: must hold at least 2 segments")
-        if self.nonfinite not in ("stop", "skip"):
-            raise ConfigError(f"train.nonfinite={self.nonfinite!r}: allowed values are ['stop', 'skip']")
-        if self.precision not in ("auto", "fp32", "bf16"):
-            raise ConfigError(f"train.precision={self.precision!r}: allowed values are ['auto', 'fp32', 'bf16']")
-        if self.final_eval_episodes is not None and self.final_eval_episodes < 0:
-            raise ConfigError(f"train.final_eval_episodes={self.final_eval_episodes}: must be >= 0 or None")
-        if self.keep_checkpoints < 1:
-            raise ConfigError(f"train.keep_checkpoints={self.keep_checkpoints}: must be >= 1")

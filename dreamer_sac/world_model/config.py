@@ -16,10 +16,10 @@ GRAD_HEAD_GROUPS: Tuple[str, ...] = ("decoder", "reward", "cont")
 @dataclass
 class WorldModelConfig:
     # --- encoder / decoder -------------------------------------------------------------------
-    cnn_depth: int = field(default=32, metadata={"help": "CNN base depth; the 4 conv layers use depth*(1,2,4,8) channels (32,64,128,256)."})
-    cnn_kernel: int = field(default=4, metadata={"help": "Kernel size of every (transposed) conv layer; stride is 2."})
-    mlp_units: int = field(default=256, metadata={"help": "Hidden units of every MLP (vector encoder/decoder, reward/continue heads)."})
-    mlp_layers: int = field(default=2, metadata={"help": "Hidden layers (Linear-LayerNorm-SiLU) of every MLP."})
+    cnn_depth: int = field(default=32, metadata={"range": ">= 1", "help": "CNN base depth; the 4 conv layers use depth*(1,2,4,8) channels (32,64,128,256)."})
+    cnn_kernel: int = field(default=4, metadata={"range": ">= 1", "help": "Kernel size of every (transposed) conv layer; stride is 2."})
+    mlp_units: int = field(default=256, metadata={"range": ">= 1", "help": "Hidden units of every MLP (vector encoder/decoder, reward/continue heads)."})
+    mlp_layers: int = field(default=2, metadata={"range": ">= 0", "help": "Hidden layers (Linear-LayerNorm-SiLU) of every MLP."})
     decoder_proj: str = field(
         default="full",
         metadata={
@@ -29,34 +29,34 @@ class WorldModelConfig:
         },
     )
     # --- RSSM ----------------------------------------------------------------------------------
-    deter: int = field(default=256, metadata={"help": "Size of the deterministic recurrent state h (LayerNorm-GRU)."})
-    stoch: int = field(default=32, metadata={"help": "Number of categorical latent variables (discrete latent)."})
-    classes: int = field(default=32, metadata={"help": "Classes per categorical variable. The Gaussian latent uses stoch*classes dims."})
-    hidden: int = field(default=256, metadata={"help": "Hidden units of the RSSM's input, prior and posterior layers."})
+    deter: int = field(default=256, metadata={"range": ">= 1", "help": "Size of the deterministic recurrent state h (LayerNorm-GRU)."})
+    stoch: int = field(default=32, metadata={"range": ">= 1", "help": "Number of categorical latent variables (discrete latent)."})
+    classes: int = field(default=32, metadata={"range": ">= 1", "help": "Classes per categorical variable. The Gaussian latent uses stoch*classes dims."})
+    hidden: int = field(default=256, metadata={"range": ">= 1", "help": "Hidden units of the RSSM's input, prior and posterior layers."})
     latent: str = field(
         default="discrete",
         metadata={"help": "Stochastic latent: 32x32 categorical (default) or a diagonal Gaussian of the same size (ablation A8).",
                   "choices": ["discrete", "gaussian"]},
     )
-    unimix: float = field(default=0.01, metadata={"help": "Uniform mix of the categorical latent: probs = (1-unimix)*softmax + unimix/classes."})
-    min_std: float = field(default=0.1, metadata={"help": "Gaussian latent: std = softplus(raw) + min_std."})
+    unimix: float = field(default=0.01, metadata={"range": "[0, 1)", "help": "Uniform mix of the categorical latent: probs = (1-unimix)*softmax + unimix/classes."})
+    min_std: float = field(default=0.1, metadata={"range": "> 0", "help": "Gaussian latent: std = softplus(raw) + min_std."})
     initial_state: str = field(
         default="learned",
         metadata={"help": "State that is_first resets to: 'learned' (deter = tanh(param), stoch = prior mode) or 'zero'.",
                   "choices": ["learned", "zero"]},
     )
     # --- loss scales -----------------------------------------------------------------------------
-    kl_dyn_scale: float = field(default=0.5, metadata={"help": "Scale of the dynamics KL, max(free_nats, KL(sg(q) || p))."})
-    kl_rep_scale: float = field(default=0.1, metadata={"help": "Scale of the representation KL, max(free_nats, KL(q || sg(p)))."})
-    free_nats: float = field(default=1.0, metadata={"help": "Free bits: each KL term is clamped from below at this value (per step)."})
-    image_loss_scale: float = field(default=1.0, metadata={"help": "Scale of the image reconstruction loss (MSE summed over pixels)."})
-    vector_loss_scale: float = field(default=1.0, metadata={"help": "Scale of the vector reconstruction loss (symlog MSE summed over dims)."})
-    reward_eff_scale: float = field(default=1.0, metadata={"help": "lambda_1 of paper Eq. 16: scale of the R_eff MSE."})
-    reward_lane_scale: float = field(default=1.0, metadata={"help": "lambda_2 of paper Eq. 16: scale of the R_lane MSE."})
-    reward_term_scale: float = field(default=1.0, metadata={"help": "lambda_3 of paper Eq. 16: scale of the R_term two-hot cross-entropy."})
-    cont_loss_scale: float = field(default=1.0, metadata={"help": "Scale of the continue head's Bernoulli NLL."})
+    kl_dyn_scale: float = field(default=0.5, metadata={"range": ">= 0", "help": "Scale of the dynamics KL, max(free_nats, KL(sg(q) || p))."})
+    kl_rep_scale: float = field(default=0.1, metadata={"range": ">= 0", "help": "Scale of the representation KL, max(free_nats, KL(q || sg(p)))."})
+    free_nats: float = field(default=1.0, metadata={"range": ">= 0", "help": "Free bits: each KL term is clamped from below at this value (per step)."})
+    image_loss_scale: float = field(default=1.0, metadata={"range": ">= 0", "help": "Scale of the image reconstruction loss (MSE summed over pixels)."})
+    vector_loss_scale: float = field(default=1.0, metadata={"range": ">= 0", "help": "Scale of the vector reconstruction loss (symlog MSE summed over dims)."})
+    reward_eff_scale: float = field(default=1.0, metadata={"range": ">= 0", "help": "lambda_1 of paper Eq. 16: scale of the R_eff MSE."})
+    reward_lane_scale: float = field(default=1.0, metadata={"range": ">= 0", "help": "lambda_2 of paper Eq. 16: scale of the R_lane MSE."})
+    reward_term_scale: float = field(default=1.0, metadata={"range": ">= 0", "help": "lambda_3 of paper Eq. 16: scale of the R_term two-hot cross-entropy."})
+    cont_loss_scale: float = field(default=1.0, metadata={"range": ">= 0", "help": "Scale of the continue head's Bernoulli NLL."})
     # --- two-hot bins (symlog space) -------------------------------------------------------------
-    reward_bins: int = field(default=255, metadata={"help": "Number of two-hot bins of the R_term head."})
+    reward_bins: int = field(default=255, metadata={"range": ">= 2", "help": "Number of two-hot bins of the R_term head."})
     bins_low: float = field(default=-20.0, metadata={"help": "Lowest bin, in symlog space."})
     bins_high: float = field(default=20.0, metadata={"help": "Highest bin, in symlog space."})
     twohot_decode: str = field(
@@ -74,8 +74,8 @@ class WorldModelConfig:
                   "choices": list(GRAD_HEAD_GROUPS), "multiple": True},
     )
     # --- optimiser ---------------------------------------------------------------------------------
-    lr: float = field(default=1e-4, metadata={"help": "Adam learning rate of the world model."})
-    eps: float = field(default=1e-8, metadata={"help": "Adam epsilon."})
+    lr: float = field(default=1e-4, metadata={"range": "> 0", "help": "Adam learning rate of the world model."})
+    eps: float = field(default=1e-8, metadata={"range": "> 0", "help": "Adam epsilon."})
     grad_clip: float = field(default=1000.0, metadata={"help": "Clip the global gradient norm at this value (<= 0 disables clipping)."})
 
     def __post_init__(self) -> None:
@@ -114,42 +114,16 @@ class WorldModelConfig:
         }
 
     # --- checks / (de)serialisation -------------------------------------------------------------
+    CONFIG_BLOCK = "world_model"  # the name check_fields gives the fields in its messages
+
     def validate(self) -> "WorldModelConfig":
-        for f in fields(self):
-            choices = f.metadata.get("choices")
-            if choices is None:
-                continue
-            value = getattr(self, f.name)
-            if f.metadata.get("multiple"):
-                bad = [v for v in value if v not in choices]
-                if bad or len(set(value)) != len(value):
-                    raise ValueError(f"WorldModelConfig.{f.name} must be a subset (no repeats) of {choices}, got {value!r}")
-            elif value not in choices:
-                raise ValueError(f"WorldModelConfig.{f.name} must be one of {choices}, got {value!r}")
-        for name in ("cnn_depth", "cnn_kernel", "mlp_units", "deter", "stoch", "classes", "hidden"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"WorldModelConfig.{name} must be a positive integer, got {getattr(self, name)!r}")
-        if self.mlp_layers < 0:
-            raise ValueError(f"WorldModelConfig.mlp_layers must be >= 0, got {self.mlp_layers!r}")
+        from dreamer_sac.config import ConfigError, check_fields
+
+        check_fields(self)  # choices (grad_heads: a subset) and ranges of the fields' metadata
         if self.cnn_kernel % 2 != 0:
-            raise ValueError(f"WorldModelConfig.cnn_kernel must be even (stride 2, padding kernel/2-1), got {self.cnn_kernel!r}")
-        if not 0.0 <= self.unimix < 1.0:
-            raise ValueError(f"WorldModelConfig.unimix must be in [0, 1), got {self.unimix!r}")
-        if self.min_std <= 0.0:
-            raise ValueError(f"WorldModelConfig.min_std must be > 0, got {self.min_std!r}")
-        if self.reward_bins < 2:
-            raise ValueError(f"WorldModelConfig.reward_bins must be >= 2, got {self.reward_bins!r}")
-        if self.twohot_decode not in ("expected", "symexp_mean"):
-            raise ValueError(f"WorldModelConfig.twohot_decode must be 'expected' or 'symexp_mean', got {self.twohot_decode!r}")
+            raise ConfigError(f"world_model.cnn_kernel={self.cnn_kernel!r}: must be even (stride 2, padding kernel/2-1)")
         if not self.bins_low < self.bins_high:
-            raise ValueError(f"WorldModelConfig.bins_low must be < bins_high, got {self.bins_low!r} >= {self.bins_high!r}")
-        scale_fields = ("free_nats", "kl_dyn_scale", "kl_rep_scale", "image_loss_scale", "vector_loss_scale", "reward_eff_scale",
-                        "reward_lane_scale", "reward_term_scale", "cont_loss_scale")
-        for name in scale_fields:
-            if getattr(self, name) < 0:
-                raise ValueError(f"WorldModelConfig.{name} must be >= 0, got {getattr(self, name)!r}")
-        if self.lr <= 0 or self.eps <= 0:
-            raise ValueError(f"WorldModelConfig.lr and WorldModelConfig.eps must be > 0, got lr={self.lr!r}, eps={self.eps!r}")
+            raise ConfigError(f"world_model.bins_low={self.bins_low!r}: must be < world_model.bins_high={self.bins_high!r}")
         return self
 
     def to_dict(self) -> Dict[str, Any]:

@@ -14,7 +14,9 @@ Importing this module imports neither torch nor any agent: ``build`` imports its
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable, Dict, Iterator, Mapping, Sequence, Tuple
+from typing import Any, Callable, Dict, Mapping, Tuple
+
+from dreamer_sac.utils.names import LiveNames
 
 # build(cfg, device, shape) -> Agent, with shape = {"image_shape", "vector_dim", "action_dim"}
 Builder = Callable[[Any, Any, Dict[str, Any]], Any]
@@ -65,24 +67,12 @@ def compare_algos() -> Tuple[str, ...]:
     return tuple(n for n, s in _REGISTRY.items() if s.compare)
 
 
-class AlgoNames(Sequence):
+class AlgoNames(LiveNames):
     """A live, read-only view of the registered names (so a registration made after import shows
     up in ``ALGOS``, ``Config.algo``'s choices and the CLI's ``--algo`` choices)."""
 
-    def __getitem__(self, index):
-        return names()[index]
-
-    def __len__(self) -> int:
-        return len(_REGISTRY)
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(names())
-
-    def __contains__(self, name: object) -> bool:
-        return name in _REGISTRY
-
-    def __repr__(self) -> str:
-        return repr(names())
+    def __init__(self):
+        super().__init__(names)
 
 
 # ----------------------------------------------------------------------------- the paper's four

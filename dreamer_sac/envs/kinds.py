@@ -14,9 +14,10 @@ simulator.
 from __future__ import annotations
 
 import importlib
-from typing import Dict, Iterator, Sequence, Tuple, Union
+from typing import Dict, Tuple, Union
 
 from dreamer_sac.envs.rewards import DEFAULT_REWARD_PARTS, RewardPart
+from dreamer_sac.utils.names import LiveNames
 
 _KINDS: Dict[str, Union[str, type]] = {
     "metadrive": "dreamer_sac.envs.driving:MetaDriveCCEnv",
@@ -60,20 +61,8 @@ def declared_reward_parts(kind: str) -> Tuple[RewardPart, ...]:
     return parts
 
 
-class EnvKinds(Sequence):
+class EnvKinds(LiveNames):
     """A live, read-only view of the registered kinds (``env.kind``'s choices)."""
 
-    def __getitem__(self, index):
-        return kinds()[index]
-
-    def __len__(self) -> int:
-        return len(_KINDS)
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(kinds())
-
-    def __contains__(self, kind: object) -> bool:
-        return kind in _KINDS
-
-    def __repr__(self) -> str:
-        return repr(list(kinds()))
+    def __init__(self):
+        super().__init__(kinds)

@@ -175,6 +175,16 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 2 if isinstance(exc, ConfigError) else 1
 
 
+# command -> module whose main(args) runs it
+_COMMAND_MODULES = {
+    "train": "dreamer_sac.commands.train",
+    "eval": "dreamer_sac.commands.evaluate",
+    "imagine": "dreamer_sac.experiments.imagination",
+    "experiment": "dreamer_sac.experiments.grid",
+    "report": "dreamer_sac.experiments.report",
+}
+
+
 def _dispatch(args) -> int:
     if args.command in ("train", "config") and getattr(args, "set", None):
         args.set = metadrive_sets(args.set)
@@ -183,26 +193,10 @@ def _dispatch(args) -> int:
 
         args.set = metadrive_sets([s[4:] if s.startswith("env.") else s for s in args.set], prefix="")
         return envcheck.main(args)
-    if args.command == "train":
-        from dreamer_sac.commands import train
+    if args.command in _COMMAND_MODULES:  # imported lazily: `dreamer-sac --help` stays fast
+        import importlib
 
-        return train.main(args)
-    if args.command == "eval":
-        from dreamer_sac.commands import evaluate
-
-        return evaluate.main(args)
-    if args.command == "imagine":
-        from dreamer_sac.experiments import imagination
-
-        return imagination.main(args)
-    if args.command == "experiment":
-        from dreamer_sac.experiments import grid
-
-        return grid.main(args)
-    if args.command == "report":
-        from dreamer_sac.experiments import report
-
-        return report.main(args)
+        return importlib.import_module(_COMMAND_MODULES[args.command]).main(args)
     if args.command == "config":
         from dreamer_sac.presets import print_config, resolve
 

@@ -72,12 +72,10 @@ def _interpolate_twohot(x: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
 
 
 def bin_values(bins: torch.Tensor) -> torch.Tensor:
-    """``symexp(bins)`` in float32, made exactly antisymmetric when the bins are symmetric."""
-    bins = bins.to(torch.float32)
-    values = symexp(bins)
-    if torch.allclose(bins, -bins.flip(0), rtol=0.0, atol=1e-5):
-        values = 0.5 * (values - values.flip(0))
-    return values
+    """``symexp(bins)`` in float32: the value of each bin. ``symexp`` is exactly odd in floating
+    point (sign times a function of |x|), so the exactly antisymmetric bins of :func:`make_bins`
+    give exactly antisymmetric values; no check (and no host sync) is needed here."""
+    return symexp(bins.to(torch.float32))
 
 
 def twohot_encode_value(x: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
@@ -88,7 +86,7 @@ def twohot_encode_value(x: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
     ``p = E[w(x)]``, so the decode ``sum_i p_i symexp(b_i) = E[x]`` is the unbiased mean of any
     target distribution -- a point target and a crash/no-crash mixture alike (issue 12).
     """
-    return _interpolate_twohot(x, bin_values(bins).to(bins.device))
+    return _interpolate_twohot(x, bin_values(bins))
 
 
 def twohot_encode(x: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
@@ -118,9 +116,10 @@ def twohot_decode(logits: torch.Tensor, bins: torch.Tensor, mode: str = "expecte
     mixture towards its larger mode: the example above decodes to symexp(0.1 * symlog(-40))
     = -0.45, so rare large penalties (crashes) are under-priced ~10x.
 
-    The sum runs symmetrically (pairs ``i`` and ``K-1-i`` first) over value bins made exactly
-    antisymmetric when ``bins`` are symmetric, so a uniform distribution (a zero-initialised head)
-    decodes to exactly 0 despite values up to symexp(20) ~ 5e8 at the edges.
+    The sum always runs pairwise from the outside in (bins ``i`` and ``K-1-i`` first; for any bins
+    the same sum in another order), so over the exactly antisymmetric bins of :func:`make_bins` a
+    uniform distribution (a zero-initialised head) decodes to exactly 0 despite values up to
+    symexp(20) ~ 5e8 at the edges. No data-dependent branch: no host sync on the hot path.
     Computed in float32 whatever the logits' dtype.
     """
     probs = torch.softmax(logits.float(), dim=-1)
@@ -131,14 +130,12 @@ def twohot_decode(logits: torch.Tensor, bins: torch.Tensor, mode: str = "expecte
     values = bin_values(bins)
     K = bins.shape[0]
     m = K // 2
-    if torch.equal(values, -values.flip(0)):  # symmetric bins: pairwise sum, exact 0 for a uniform head
-        lo = (probs[..., :m] * values[:m]).flip(-1)
-        hi = probs[..., K - m:] * values[K - m:]
-        out = (lo + hi).sum(-1)
-        if K % 2:
-            out = out + probs[..., m] * values[m]
-        return out
-    return (probs * values).sum(-1)
+    lo = (probs[..., :m] * values[:m]).flip(-1)
+    hi = probs[..., K - m:] * values[K - m:]
+    out = (lo + hi).sum(-1)
+    if K % 2:
+        out = out + probs[..., m] * values[m]
+    return out
 
 
 def _check_mode(mode: str) -> None:

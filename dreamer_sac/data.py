@@ -47,6 +47,15 @@ assert set(OBSERVATION_FIELDS + FLAG_FIELDS) == set(RESERVED_NAMES), "a reward p
 DEFAULT_REWARD_NAMES = tuple(p.name for p in DEFAULT_REWARD_PARTS)
 
 
+def sum_parts(parts: Mapping[str, torch.Tensor]) -> torch.Tensor:
+    """The sum of reward-part tensors, in declaration order (paper Eq. 6); at least one part."""
+    values = iter(parts.values())
+    total = next(values)
+    for v in values:
+        total = total + v
+    return total
+
+
 def reward_names(parts: Sequence) -> Tuple[str, ...]:
     """Names of reward parts given as RewardPart declarations or names."""
     return tuple(p.name if isinstance(p, RewardPart) else str(p) for p in parts)
@@ -82,11 +91,7 @@ class SequenceBatch:
     @property
     def reward(self) -> torch.Tensor:
         """Total reward, the sum of the parts (paper Eq. 6: R = R_eff + R_lane + R_term)."""
-        parts = iter(self.rewards.values())
-        total = next(parts)
-        for part in parts:
-            total = total + part
-        return total
+        return sum_parts(self.rewards)
 
     @property
     def cont(self) -> torch.Tensor:

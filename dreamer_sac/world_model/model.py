@@ -13,7 +13,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..data import DEFAULT_REWARD_PARTS, RewardPart, SequenceBatch
+from ..data import DEFAULT_REWARD_PARTS, RewardPart, SequenceBatch, sum_parts
 from ..utils.guards import check_finite
 from ..utils.optim import clip_grad_norm
 from ..utils.precision import autocast
@@ -208,14 +208,6 @@ class WorldModel(nn.Module):
                                                                                 self.cfg.twohot_decode))
                 for p in self.reward_parts}
 
-    @staticmethod
-    def _sum(parts: Dict[str, torch.Tensor]) -> torch.Tensor:
-        values = iter(parts.values())
-        total = next(values)
-        for v in values:
-            total = total + v
-        return total
-
     @_mixed_precision
     def heads(self, feature: torch.Tensor, action: torch.Tensor) -> Dict[str, torch.Tensor]:
         """Expected value of every reward part (two-hot ones decoded), their sum 'reward', and the
@@ -224,14 +216,14 @@ class WorldModel(nn.Module):
         out = self._expected_rewards(self._reward_outputs(x))
         rewards = dict(out)
         out["cont"] = torch.sigmoid(self.cont_head(x).squeeze(-1))
-        out["reward"] = self._sum(rewards)
+        out["reward"] = sum_parts(rewards)
         return out
 
     @_mixed_precision
     def reward(self, feature: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Total predicted reward, the sum of the parts' expectations (paper Eq. 6:
         E[R_eff] + E[R_lane] + E[R_term])."""
-        return self._sum(self._expected_rewards(self._reward_outputs(self._head_input(feature, action))))
+        return sum_parts(self._expected_rewards(self._reward_outputs(self._head_input(feature, action))))
 
     @_mixed_precision
     def cont(self, feature: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -304,7 +296,7 @@ class WorldModel(nn.Module):
             mt["kl"] = kl_rep.detach().mean()
             mt["post_entropy"] = self.rssm.entropy(post).mean()
             mt["prior_entropy"] = self.rssm.entropy(prior).mean()
-            r_pred = self._sum(self._expected_rewards(reward_out))
+            r_pred = sum_parts(self._expected_rewards(reward_out))
             mt["reward_mae"] = masked_mean((r_pred - b.reward).abs())
             mt["cont_acc"] = masked_mean(((cont_logit > 0).float() == cont_target).float())
         return losses, post, mt

@@ -353,17 +353,19 @@ class Trainer:
         that dies or hangs is restarted and the evaluation repeated once (counted in the logs)."""
         worker = self._eval_env() if scenarios == "test" else EnvWorker(self.make_env(scenarios),
                                                                        timeout=self.tcfg.env_timeout, name="eval-env")
+        def run():
+            return evaluate_policy(self.agent, worker, episodes, SCENARIO_SETS[scenarios][1], video_path=video_path,
+                                   reward_parts=self.replay.reward_parts)
+
         try:
             try:
-                stats = evaluate_policy(self.agent, worker, episodes, SCENARIO_SETS[scenarios][1], video_path=video_path,
-                                        reward_parts=self.replay.reward_parts)
+                stats = run()
             except WorkerError as exc:
                 self.counters["worker_restarts"] += 1
                 print(f"[dreamer-sac] evaluation worker failed ({exc}); restarting it and repeating the evaluation",
                       flush=True)
                 worker.restart()
-                stats = evaluate_policy(self.agent, worker, episodes, SCENARIO_SETS[scenarios][1], video_path=video_path,
-                                        reward_parts=self.replay.reward_parts)
+                stats = run()
         finally:
             if scenarios != "test":
                 worker.close()

@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from dreamer_sac.utils.memory import keep_freed_memory
-from dreamer_sac.utils.precision import RESOLVED, autocast
+from dreamer_sac.utils.precision import RESOLVED
 
 
 def obs_to_tensors(obs: Mapping[str, np.ndarray], device: torch.device) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -61,10 +61,6 @@ class Agent(nn.Module):
             if module is not self and isinstance(getattr(type(module), "precision", None), str):
                 module.precision = precision
         return self
-
-    def autocast(self):
-        """Context manager: bf16 autocast on this agent's device when its precision is bf16, else a no-op."""
-        return autocast(self.precision, self._device)
 
     def initial_state(self, n: int) -> Any:
         return None

@@ -235,14 +235,10 @@ def imagination_frames(result: Mapping[str, Any], title: str = "") -> List[np.nd
 
 
 def write_gif(frames: List[np.ndarray], path: Path, fps: int = 5) -> Path:
-    import imageio.v2 as imageio
+    """The frames as a looping GIF, written atomically (the evaluation's video writer, unscaled)."""
+    from dreamer_sac.training.evaluation import write_video
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp" + path.suffix)
-    imageio.mimsave(tmp, frames, duration=1.0 / max(fps, 1), loop=0)
-    tmp.replace(path)
-    return path
+    return write_video(frames, path, fps=max(fps, 1), scale=1)
 
 
 def main(args) -> int:

@@ -139,7 +139,7 @@ def write_video(frames: List[np.ndarray], path: Path, fps: int = 10, scale: int 
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    big = [np.kron(f, np.ones((scale, scale, 1), dtype=np.uint8)) for f in frames]
+    big = frames if scale == 1 else [np.kron(f, np.ones((scale, scale, 1), dtype=np.uint8)) for f in frames]
     tmp = path.with_name(path.name + ".tmp" + path.suffix)
     imageio.mimsave(tmp, big, duration=1.0 / fps, loop=0)
     tmp.replace(path)

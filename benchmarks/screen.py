@@ -28,20 +28,38 @@ sys.path.insert(0, str(ROOT))
 
 from dreamer_sac.experiments.stats import bootstrap_ci  # noqa: E402
 
+THRESHOLD = 200.0
 KEYS = ("return_mean", "success_rate", "crash_rate", "out_of_road_rate", "route_completion_mean", "avg_speed_kmh")
 
 
 def read_evals(run: Path) -> List[Dict[str, float]]:
-    out = []
+    """The run's evaluations in order, each with ``minutes``: the run's wall time (training, earlier
+    evaluations included) when training reached the evaluated step, i.e. before that evaluation ran
+    -- the ``train/wall_time`` logged at that step (``log_every`` divides ``eval_every``), else the
+    latest one logged before it."""
+    out, wall = [], []
     for line in (run / "metrics.jsonl").read_text().splitlines():
         if not line.strip():
             continue
         rec = json.loads(line)
+        if "train/wall_time" in rec:
+            wall.append((rec["step"], rec["train/wall_time"]))
         ev = {k[5:]: v for k, v in rec.items() if k.startswith("eval/")}
         if ev:
             ev["step"] = rec["step"]
+            before = [w for s, w in wall if s <= rec["step"]]
+            ev["minutes"] = before[-1] / 60.0 if before else None
             out.append(ev)
     return out
+
+
+def minutes_to(evals: List[Dict[str, float]], threshold: float):
+    """Wall minutes to the first evaluation (periodic or final) whose mean return reaches
+    ``threshold``; None if none does (issue 12: "the wall time to reach a mean test return of 200")."""
+    for e in evals:
+        if e.get("return_mean") is not None and e["return_mean"] >= threshold:
+            return e.get("minutes")
+    return None
 
 
 def diff_ci(a: np.ndarray, b: np.ndarray, n: int = 4000, seed: int = 0):
@@ -65,8 +83,11 @@ def summarise(arms: Dict[str, List[Path]]) -> dict:
             final = evals[-1] if evals and evals[-1].get("episodes", 0) >= 50 else None
             seeds[str(cfg["seed"])] = {
                 "run": run.name,
-                "evals": [{k: e.get(k) for k in ("step", "episodes", *KEYS)} for e in evals],
-                "final": None if final is None else {k: final.get(k) for k in ("step", "episodes", *KEYS)},
+                "algo": cfg.get("algo"),
+                "preset": cfg.get("preset"),
+                "evals": [{k: e.get(k) for k in ("step", "minutes", "episodes", *KEYS)} for e in evals],
+                "final": None if final is None else {k: final.get(k) for k in ("step", "minutes", "episodes", *KEYS)},
+                "minutes_to_200": minutes_to(evals, THRESHOLD),
             }
         arm = {"seeds": seeds, "final_mean": {}}
         for key in KEYS:
@@ -86,27 +107,47 @@ def summarise(arms: Dict[str, List[Path]]) -> dict:
     return result
 
 
+def issue_summary(result: dict, minutes: float) -> dict:
+    """``summary.json`` in issue 12's format: ``{"<arm>": {"minutes", "preset", "seeds": {"<seed>":
+    {"test_return_mean", "success_rate", "route_completion_mean", "minutes_to_200"}}}}`` -- the arm
+    names are the algorithms' (``--arm dreamer-sac=... --arm sac=...``)."""
+    out = {}
+    for name, arm in result["arms"].items():
+        presets = {s["preset"] for s in arm["seeds"].values()}
+        seeds = {}
+        for seed, s in sorted(arm["seeds"].items()):
+            f = s["final"] or {}
+            seeds[seed] = {"test_return_mean": f.get("return_mean"), "success_rate": f.get("success_rate"),
+                           "route_completion_mean": f.get("route_completion_mean"),
+                           "minutes_to_200": s["minutes_to_200"]}
+        out[name] = {"minutes": minutes, "preset": presets.pop() if len(presets) == 1 else sorted(presets),
+                     "seeds": seeds}
+    return out
+
+
 def markdown(result: dict, title: str, command: str) -> str:
     lines = [f"# {title}", "", "Command:", "", "```bash", command, "```", ""]
     lines += ["## Final evaluation (deterministic policy, 50 test scenarios), every seed", "",
-              "| arm | seed | env steps | test return | success | crash | out of road | route completion | speed (km/h) |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "| arm | seed | env steps | wall min | test return | success | crash | out of road | route completion | speed (km/h) | min to 200 |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, arm in result["arms"].items():
         for seed, s in sorted(arm["seeds"].items()):
             f = s["final"]
             if f is None:
-                lines.append(f"| {name} | {seed} | — | (no final evaluation) | | | | | |")
+                lines.append(f"| {name} | {seed} | — | — | (no final evaluation) | | | | | | |")
                 continue
-            lines.append(f"| {name} | {seed} | {f['step']:,} | {f['return_mean']:.1f} | {100 * f['success_rate']:.0f}% | "
+            wall = "—" if f.get("minutes") is None else f"{f['minutes']:.0f}"
+            m200 = "—" if s["minutes_to_200"] is None else f"{s['minutes_to_200']:.0f}"
+            lines.append(f"| {name} | {seed} | {f['step']:,} | {wall} | {f['return_mean']:.1f} | {100 * f['success_rate']:.0f}% | "
                          f"{100 * f['crash_rate']:.0f}% | {100 * f['out_of_road_rate']:.0f}% | "
-                         f"{100 * f['route_completion_mean']:.0f}% | {f['avg_speed_kmh']:.1f} |")
+                         f"{100 * f['route_completion_mean']:.0f}% | {f['avg_speed_kmh']:.1f} | {m200} |")
         m = arm["final_mean"]
         if m:
             r, sr = m["return_mean"], m["success_rate"]
-            lines.append(f"| **{name} mean** (95% CI over seeds) | n={r['n']} | | **{r['mean']:.1f}** [{r['low']:.1f}, {r['high']:.1f}] | "
+            lines.append(f"| **{name} mean** (95% CI over seeds) | n={r['n']} | | | **{r['mean']:.1f}** [{r['low']:.1f}, {r['high']:.1f}] | "
                          f"{100 * sr['mean']:.0f}% [{100 * sr['low']:.0f}, {100 * sr['high']:.0f}] | "
                          f"{100 * m['crash_rate']['mean']:.0f}% | {100 * m['out_of_road_rate']['mean']:.0f}% | "
-                         f"{100 * m['route_completion_mean']['mean']:.0f}% | {m['avg_speed_kmh']['mean']:.1f} |")
+                         f"{100 * m['route_completion_mean']['mean']:.0f}% | {m['avg_speed_kmh']['mean']:.1f} | |")
     if result["differences"]:
         lines += ["", "## Differences of the means (bootstrap 95% interval, seeds resampled per arm)", "",
                   "| comparison | test return | success | crash |", "|---|---:|---:|---:|"]
@@ -131,16 +172,22 @@ def plot(result: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5), sharey=True)
     for i, (name, arm) in enumerate(result["arms"].items()):
         for j, s in enumerate(arm["seeds"].values()):
-            steps = [e["step"] for e in s["evals"]]
             rets = [e["return_mean"] for e in s["evals"]]
-            ax.plot(steps, rets, color=f"C{i}", alpha=0.8, marker="o", ms=3, label=name if j == 0 else None)
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("test return (deterministic)")
-    ax.grid(alpha=0.3)
-    ax.legend()
+            axes[0].plot([e["step"] for e in s["evals"]], rets, color=f"C{i}", alpha=0.8, marker="o", ms=3,
+                         label=name if j == 0 else None)
+            mins = [e.get("minutes") for e in s["evals"]]
+            if all(m is not None for m in mins):
+                axes[1].plot(mins, rets, color=f"C{i}", alpha=0.8, marker="o", ms=3)
+    axes[0].set_xlabel("env steps")
+    axes[1].set_xlabel("wall minutes (as measured; shared machine unless stated)")
+    axes[0].set_ylabel("test return (deterministic)")
+    for ax in axes:
+        ax.axhline(THRESHOLD, color="grey", lw=0.8, ls=":")
+        ax.grid(alpha=0.3)
+    axes[0].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -153,6 +200,8 @@ def main(argv=None) -> None:
     p.add_argument("--title", default="Learning screen")
     p.add_argument("--command", default="(not recorded)")
     p.add_argument("--note", default="", help="extra markdown appended (machine, commit, caveats)")
+    p.add_argument("--summary", default=None, help="also write issue 12's summary.json here (arm names = algos)")
+    p.add_argument("--minutes", type=float, default=None, help="the runs' wall budget, for --summary")
     args = p.parse_args(argv)
     arms = {}
     for spec in args.arm:
@@ -170,6 +219,10 @@ def main(argv=None) -> None:
     out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
     out.with_suffix(".md").write_text(markdown(result, args.title, args.command) + ("\n" + args.note + "\n" if args.note else ""))
     plot(result, out.with_suffix(".png"))
+    if args.summary:
+        if args.minutes is None:
+            raise SystemExit("--summary needs --minutes (the runs' wall budget)")
+        Path(args.summary).write_text(json.dumps(issue_summary(result, args.minutes), indent=1) + "\n")
     print(out.with_suffix(".md").read_text())
 
 

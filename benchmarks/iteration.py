@@ -13,6 +13,20 @@ is the real one and nothing is learned.
     python benchmarks/iteration.py --scaling --out benchmarks/results/scaling_64.json
     # float32 vs bf16 mixed precision (issue 15) at the cpu and the paper sizes, fresh processes A B A B
     python benchmarks/iteration.py --precision both --sizes cpu paper --fresh --out benchmarks/results/precision.json
+    # ... and ours vs SheepRL in both precisions: SheepRL's 32-true and bf16-mixed sides join our fp32
+    # and bf16 ones (A B C D A B C D) at the size 'sheeprl' (paper networks at 64x64x3, B 16 x T 32;
+    # added to --sizes if missing); writes ratio_world_model_best / _equal_fp32 / _equal_bf16
+    python benchmarks/iteration.py --precision both --sizes cpu paper sheeprl --fresh
+        --sheeprl --sheeprl-precision 32-true bf16-mixed --out benchmarks/results/precision.json   # (one line)
+
+SheepRL sides: ``--sheeprl-precision 32-true bf16-mixed`` (Lightning Fabric's ``fabric.precision``;
+default 32-true alone, named ``sheeprl`` as in issue 8; with several, or with ``--precision both``,
+the sides are ``sheeprl_fp32`` / ``sheeprl_bf16``), ``--sheeprl-set KEY=VALUE`` for any other Hydra
+override of SheepRL (e.g. ``algo.compile.enabled=True``). SheepRL rejects 84x84 (powers of 2 only),
+so it runs at ``--sheeprl-image-size`` (64) with 3 channels and the B, T of the size it joins; with
+``--precision both`` that is the size ``sheeprl`` (or the default size when ``--sizes`` is not
+given). A SheepRL side that fails to build or run (e.g. a precision it cannot do on this device) is
+kept in the JSON as ``{"error": <its stderr tail>}`` and the run goes on; its ratios are null.
 
 Method: every side runs in its own long-lived worker process (ours in this interpreter's
 environment, SheepRL in ``.bench_env``), built and warmed up once; the driver then asks them in
@@ -24,12 +38,14 @@ min-max over all timed iterations, per side and per phase, and the ratios of the
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import os
 import platform
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -37,6 +53,8 @@ ROOT = Path(__file__).resolve().parents[1]
 BENCH_ENV = ROOT / ".bench_env"
 SHEEPRL_VERSION = "0.8.4"
 PHASES = ("sample", "world_model", "real_targets", "imagination", "critic", "actor")
+# SheepRL's Lightning Fabric precisions (sheeprl_update.py --precision) and the names of their sides
+SHEEPRL_SIDES = {"32-true": "sheeprl_fp32", "bf16-mixed": "sheeprl_bf16"}
 
 
 # ----------------------------------------------------------------------------------------- helpers
@@ -63,25 +81,47 @@ def load_average():
         return None
 
 
+def _bench_env_ok(py: Path) -> bool:
+    """.bench_env has sheeprl==SHEEPRL_VERSION and imports *this* environment's torch (same version, same files)."""
+    import torch
+
+    check = (f"import os, sheeprl, torch; assert sheeprl.__version__ == '{SHEEPRL_VERSION}', sheeprl.__version__; "
+             f"assert torch.__version__ == '{torch.__version__}', torch.__version__; "
+             f"assert os.path.realpath(torch.__file__) == {os.path.realpath(torch.__file__)!r}, torch.__file__")
+    return subprocess.run([str(py), "-c", check], capture_output=True).returncode == 0
+
+
 def ensure_bench_env(python: str = sys.executable) -> Path:
     """Create ``.bench_env`` with sheeprl==0.8.4 beside the installed torch (never a dependency of
-    the package). pip gets a constraints file pinning torch to this environment's version, so it
-    cannot pull another (e.g. CUDA) build."""
+    the package) and return its python.
+
+    The installed torch is reused, not reinstalled: a ``.pth`` file puts the site-packages that hold
+    this environment's torch on ``.bench_env``'s path (after its own site-packages, so what pip
+    installs there wins), and pip gets a constraints file pinning torch (and numpy) to the exact
+    installed versions, local label included (``2.13.0+cpu``). pip then sees torch as already
+    installed and can neither pull another build (a bare ``torch==2.13.0`` from PyPI is the CUDA
+    wheel) nor touch this environment: packages that need another version than the ones found
+    there are installed into ``.bench_env`` only."""
+    import numpy
     import torch
 
     py = BENCH_ENV / "bin" / "python"
-    if py.exists():
-        ok = subprocess.run([str(py), "-c", f"import sheeprl, torch; assert sheeprl.__version__ == '{SHEEPRL_VERSION}'"],
-                            capture_output=True).returncode == 0
-        if ok:
-            return py
-    print(f"[iteration] creating {BENCH_ENV} with sheeprl=={SHEEPRL_VERSION} (benchmark only) ...", flush=True)
-    subprocess.run([python, "-m", "venv", str(BENCH_ENV)], check=True)
-    torch_version = torch.__version__.split("+")[0]
+    if py.exists() and _bench_env_ok(py):
+        return py
+    print(f"[iteration] creating {BENCH_ENV} with sheeprl=={SHEEPRL_VERSION} (benchmark only), reusing torch "
+          f"{torch.__version__} ...", flush=True)
+    subprocess.run([python, "-m", "venv", "--clear", str(BENCH_ENV)], check=True)
+    site = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                          check=True, capture_output=True, text=True).stdout.strip()
+    torch_site = Path(torch.__file__).resolve().parents[1]
+    (Path(site) / "_dreamer_sac_base_site.pth").write_text(f"{torch_site}\n")
     constraints = BENCH_ENV / "constraints.txt"
-    constraints.write_text(f"torch=={torch_version}\n")
+    constraints.write_text(f"torch=={torch.__version__}\nnumpy=={numpy.__version__}\n")
     subprocess.run([str(py), "-m", "pip", "install", "-q", f"sheeprl=={SHEEPRL_VERSION}", "-c", str(constraints)],
                    check=True)
+    if not _bench_env_ok(py):
+        raise SystemExit(f"{BENCH_ENV}: sheeprl=={SHEEPRL_VERSION} or the reused torch {torch.__version__} "
+                         f"({torch_site}) does not import there")
     return py
 
 
@@ -235,24 +275,43 @@ def serve(step, info, warmup: int):
 
 
 # ----------------------------------------------------------------------------------------- driver
+class WorkerError(RuntimeError):
+    """A worker died (building, warming up or timing); the message ends with the tail of its stderr."""
+
+
 class Worker:
     def __init__(self, name, cmd, env=None):
         self.name = name
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True, cwd=ROOT, env=env)
+        self.stderr_tail = collections.deque(maxlen=80)  # for the error message; stderr is still shown as it comes
+        self._tee = threading.Thread(target=self._pump_stderr, daemon=True)
+        self._tee.start()
         self.info = self._read()
+
+    def _pump_stderr(self):
+        for line in self.proc.stderr:
+            sys.stderr.write(line)
+            sys.stderr.flush()
+            self.stderr_tail.append(line)
 
     def _read(self):
         while True:
             line = self.proc.stdout.readline()
             if not line:
-                raise SystemExit(f"worker {self.name} exited ({self.proc.wait()})")
+                rc = self.proc.wait()
+                self._tee.join(timeout=10)
+                raise WorkerError(f"worker {self.name} exited ({rc}):\n" + "".join(self.stderr_tail)[-4000:])
             line = line.strip()
             if line.startswith("{"):
                 return json.loads(line)
 
     def run(self, n):
-        self.proc.stdin.write(f"run {n}\n")
-        self.proc.stdin.flush()
+        try:
+            self.proc.stdin.write(f"run {n}\n")
+            self.proc.stdin.flush()
+        except OSError:
+            pass  # it died: _read reports it with its stderr
         return self._read()["runs"]
 
     def close(self):
@@ -262,6 +321,7 @@ class Worker:
         except OSError:
             pass
         self.proc.wait(timeout=60)
+        self._tee.join(timeout=10)
 
 
 def worker_env(threads, root=ROOT):
@@ -283,32 +343,82 @@ def our_cmd(args, sets, variants=()):
     return cmd
 
 
-def sheeprl_cmd(args, py):
-    return [str(py), str(Path(__file__).resolve().parent / "sheeprl_update.py"), "--serve", "--threads", str(args.threads),
-            "--image-size", str(args.sheeprl_image_size), "--batch", str(args.batch), "--seq", str(args.seq),
-            "--horizon", str(args.sheeprl_horizon), "--warmup", str(args.warmup)] + (
-                ["--keep-freed-memory"] if args.sheeprl_keep_freed_memory else [])
+def sheeprl_cmd(args, py, precision="32-true"):
+    cmd = [str(py), str(Path(__file__).resolve().parent / "sheeprl_update.py"), "--serve", "--threads", str(args.threads),
+           "--image-size", str(args.sheeprl_image_size), "--batch", str(args.batch), "--seq", str(args.seq),
+           "--horizon", str(args.sheeprl_horizon), "--warmup", str(args.warmup), "--precision", precision]
+    cmd += ["--keep-freed-memory"] if args.sheeprl_keep_freed_memory else []
+    for s in args.sheeprl_set or []:
+        cmd += ["--set", s]
+    return cmd
 
 
-def alternate(specs, rounds, iters, fresh=False, pause=0.5):
+def sheeprl_specs(args, py, single_name=None):
+    """(name, command, environment) of the SheepRL side(s), one per ``--sheeprl-precision``: named
+    sheeprl_fp32 / sheeprl_bf16, or ``single_name`` when only 32-true is asked for (the issue-8 name)."""
+    precisions = list(dict.fromkeys(args.sheeprl_precision))
+    specs = []
+    for p in precisions:
+        name = single_name if single_name and precisions == ["32-true"] else SHEEPRL_SIDES[p]
+        specs.append((name, sheeprl_cmd(args, py, p), worker_env(args.threads)))
+    return specs
+
+
+def sheeprl_side(name, xs, info, error=None, precision=None):
+    """Summary of one SheepRL side (full, world model, actor+critic), or its error text if it did not run."""
+    if error is not None:
+        last = [line for line in error.splitlines() if line.strip()]
+        print(f"[iteration] {name} did not run: {last[-1] if last else error}")
+        return {"error": error, "info": info, "precision_requested": precision}
+    s = {"info": info, **{k: summary([x[k] for x in xs]) for k in ("full", "world_model", "actor_critic")}}
+    print(f"[iteration] {name} full {fmt(s['full'])}; world_model {fmt(s['world_model'])}; "
+          f"actor+critic {fmt(s['actor_critic'])}")
+    return s
+
+
+def alternate(specs, rounds, iters, fresh=False, pause=0.5, tolerant=(), errors=None):
     """A B A B ...: each round asks every side in turn for ``iters`` timed iterations.
 
     ``specs`` are (name, command, environment). By default every side is one long-lived worker
     (built and warmed up once). ``fresh``: each side's turn is a new process (built and warmed
     up again, then closed), so no two benchmark processes are alive at the same time.
+    A side named in ``tolerant`` that fails (e.g. SheepRL in a precision it cannot run) is
+    dropped and its error text stored in ``errors[name]``; any other failure ends the run.
     Returns (runs per side, load averages, info per side)."""
     runs = {name: [] for name, _, _ in specs}
     infos = {}
     loads = []
-    workers = {} if fresh else {name: Worker(name, cmd, env) for name, cmd, env in specs}
+    errors = {} if errors is None else errors
+    workers = {}
+
+    def failed(name, exc):
+        if name not in tolerant:
+            raise SystemExit(str(exc))
+        errors[name] = str(exc)
+        w = workers.pop(name, None)
+        if w is not None:
+            w.close()
+
     try:
+        if not fresh:
+            for name, cmd, env in specs:
+                try:
+                    workers[name] = Worker(name, cmd, env)
+                except WorkerError as exc:
+                    failed(name, exc)
         for r in range(rounds):
             for name, cmd, env in specs:
-                w = Worker(name, cmd, env) if fresh else workers[name]
-                infos[name] = w.info
-                time.sleep(pause)  # let the other worker's threads go idle
-                loads.append(load_average())
-                got = w.run(iters)
+                if name in errors:
+                    continue
+                try:
+                    w = Worker(name, cmd, env) if fresh else workers[name]
+                    infos[name] = w.info
+                    time.sleep(pause)  # let the other worker's threads go idle
+                    loads.append(load_average())
+                    got = w.run(iters)
+                except WorkerError as exc:
+                    failed(name, exc)
+                    continue
                 if fresh:
                     w.close()
                 runs[name] += got
@@ -352,10 +462,11 @@ def compare(args):
         env = worker_env(args.threads, args.baseline_root or ROOT)
         env.update(kv.split("=", 1) for kv in args.ab_env or [])
         specs.append(("baseline", our_cmd(args, sets, args.ab or []), env))
-    if args.sheeprl:
-        py = ensure_bench_env()
-        specs.append(("sheeprl", sheeprl_cmd(args, py), worker_env(args.threads)))
-    runs, loads, infos = alternate(specs, args.rounds, args.iters, fresh=args.fresh)
+    sh_specs = sheeprl_specs(args, ensure_bench_env(), single_name="sheeprl") if args.sheeprl else []
+    specs += sh_specs
+    errors = {}
+    runs, loads, infos = alternate(specs, args.rounds, args.iters, fresh=args.fresh,
+                                   tolerant={name for name, _, _ in sh_specs}, errors=errors)
     result = {"what": "time of one training iteration (s)", "threads": args.threads, "machine": machine(),
               "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "rounds": args.rounds, "iters": args.iters,
               "warmup": args.warmup, "fresh_processes": bool(args.fresh), "ab_env": args.ab_env or [],
@@ -367,31 +478,68 @@ def compare(args):
                             "ours_over_baseline_min": o["full"]["min"] / b["full"]["min"]}
         print(f"[iteration] ours / baseline {o['full']['median'] / b['full']['median']:.3f} (medians), "
               f"{o['full']['min'] / b['full']['min']:.3f} (minima)")
-    if args.sheeprl:
-        sh = runs["sheeprl"]
-        s = {"info": infos["sheeprl"], **{k: summary([x[k] for x in sh]) for k in ("full", "world_model", "actor_critic")}}
-        result["sides"]["sheeprl"] = s
+    for name, cmd, _ in sh_specs:
+        precision = cmd[cmd.index("--precision") + 1]
+        s = result["sides"][name] = sheeprl_side(name, runs[name], infos.get(name), errors.get(name), precision)
+        if "error" in s:
+            continue
+        tag = "sheeprl" if name == "sheeprl" else name  # issue-8 keys for the single float32 SheepRL side
         result.setdefault("ratios", {}).update({
-            "ours_over_sheeprl_world_model": o["full"]["median"] / s["world_model"]["median"],
-            "ours_over_sheeprl_full": o["full"]["median"] / s["full"]["median"],
-            "ours_world_model_over_sheeprl_world_model": o["world_model"]["median"] / s["world_model"]["median"],
+            f"ours_over_{tag}_world_model": o["full"]["median"] / s["world_model"]["median"],
+            f"ours_over_{tag}_full": o["full"]["median"] / s["full"]["median"],
+            f"ours_world_model_over_{tag}_world_model": o["world_model"]["median"] / s["world_model"]["median"],
         })
-        print(f"[iteration] sheeprl  full {fmt(s['full'])}; world_model {fmt(s['world_model'])}; "
-              f"actor+critic {fmt(s['actor_critic'])}")
+    if sh_specs and result.get("ratios"):
         print("[iteration] ratios " + ", ".join(f"{k} {v:.2f}" for k, v in result["ratios"].items()))
     return result
 
 
-# sizes of the precision benchmark: (preset, image size, B, T); H = 5 in both
-PRECISION_SIZES = {"cpu": ("cpu", 64, 16, 16), "paper": ("paper", 84, 16, 32)}
+# sizes of the precision benchmark: (preset, image size, B, T, image channels; None = the top-down
+# image's 5); H = --horizon (5). "sheeprl" is SheepRL's anchor (issue 8): the paper's networks at its
+# 64x64x3 image, B 16 x T 32 -- the only size at which the SheepRL sides (--sheeprl) run.
+PRECISION_SIZES = {"cpu": ("cpu", 64, 16, 16, None), "paper": ("paper", 84, 16, 32, None),
+                   "sheeprl": ("paper", 64, 16, 32, 3)}
 PRECISION_PHASES = ("world_model", "imagination", "critic", "actor", "full")
+
+
+def sheeprl_ratios(entry) -> dict:
+    """World-model update (and whole-iteration) time ratios ours / SheepRL of one size entry:
+    ``ratio_world_model_best`` = our fastest world-model median (fp32 or bf16) / SheepRL's fastest
+    (32-true or bf16-mixed), ``ratio_world_model_equal_fp32`` / ``_bf16`` = the same precision on
+    both sides (None where a side did not run)."""
+    sides = entry["sides"]
+    ours = {p: sides[p] for p in ("fp32", "bf16") if p in sides}
+    theirs = {p: sides[f"sheeprl_{p}"] for p in ("fp32", "bf16") if "world_model" in sides.get(f"sheeprl_{p}", {})}
+    out = {}
+    for key, phase in (("world_model", "world_model"), ("full", "full")):
+        for p in ("fp32", "bf16"):
+            out[f"ratio_{key}_equal_{p}"] = (ours[p][phase]["median"] / theirs[p][phase]["median"]
+                                             if p in ours and p in theirs else None)
+        if ours and theirs:
+            o = min(ours, key=lambda p: ours[p][phase]["median"])
+            t = min(theirs, key=lambda p: theirs[p][phase]["median"])
+            out[f"ratio_{key}_best"] = ours[o][phase]["median"] / theirs[t][phase]["median"]
+            out[f"ratio_{key}_best_sides"] = [o, f"sheeprl_{t}"]
+        else:
+            out[f"ratio_{key}_best"], out[f"ratio_{key}_best_sides"] = None, None
+    return out
 
 
 def compare_precision(args):
     """float32 against bf16 mixed precision (train.precision), the two sides alternating (A B A B,
     fresh processes with --fresh), at each of ``--sizes`` (default: the sizes of --preset/--image-size/
-    --batch/--seq). Speedup = float32 median / bf16 median, per phase."""
-    sizes = args.sizes or [None]
+    --batch/--seq). Speedup = float32 median / bf16 median, per phase.
+
+    With ``--sheeprl``, SheepRL's update in each of ``--sheeprl-precision`` (sides sheeprl_fp32 /
+    sheeprl_bf16) joins the alternation at one size: ``sheeprl`` (added to ``--sizes`` if missing),
+    or the default size when ``--sizes`` is not given; SheepRL runs at its --sheeprl-image-size
+    with that size's B and T. A SheepRL side that fails is recorded with its error text."""
+    sizes = list(args.sizes or [None])
+    if args.sheeprl and args.sizes and "sheeprl" not in sizes:
+        print("[iteration] --sheeprl: adding the size 'sheeprl' (SheepRL's 64x64x3, B 16 x T 32, paper networks)")
+        sizes.append("sheeprl")
+    sheeprl_at = ("sheeprl" if args.sizes else None) if args.sheeprl else False
+    bench_py = ensure_bench_env() if args.sheeprl else None
     result = {"what": "float32 vs bf16 mixed precision (torch.autocast), time of one Dreamer-SAC iteration (s) "
                       "and of its phases; speedup = fp32 median / bf16 median",
               "threads": args.threads, "machine": machine(), "device": args.device,
@@ -400,16 +548,23 @@ def compare_precision(args):
     for size in sizes:
         a = argparse.Namespace(**vars(args))
         if size is not None:
-            a.preset, a.image_size, a.batch, a.seq = PRECISION_SIZES[size]
+            a.preset, a.image_size, a.batch, a.seq, channels = PRECISION_SIZES[size]
+            if a.channels is None:
+                a.channels = channels
         name = size or f"{a.preset}_{a.image_size}"
         sets = base_sets(a)
         specs = [(p, our_cmd(a, sets + [f"train.precision={p}"], args.variant or []), worker_env(args.threads))
                  for p in ("fp32", "bf16")]
-        print(f"[iteration] precision: {name} sizes (preset {a.preset}, {a.image_size}x{a.image_size}, "
-              f"B {a.batch} x T {a.seq}, H {a.horizon})", flush=True)
-        runs, loads, infos = alternate(specs, args.rounds, args.iters, fresh=args.fresh)
-        entry = {"preset": a.preset, "image_size": a.image_size, "batch": a.batch, "seq": a.seq, "horizon": a.horizon,
-                 "load_average_1min": loads, "sides": {}}
+        sh_specs = sheeprl_specs(a, bench_py) if sheeprl_at is not False and size == sheeprl_at else []
+        print(f"[iteration] precision: {name} sizes (preset {a.preset}, {a.image_size}x{a.image_size}x"
+              f"{a.channels or 5}, B {a.batch} x T {a.seq}, H {a.horizon})"
+              + (f"; SheepRL {' '.join(args.sheeprl_precision)} at {a.sheeprl_image_size}x{a.sheeprl_image_size}x3, "
+                 f"H {a.sheeprl_horizon}" if sh_specs else ""), flush=True)
+        errors = {}
+        runs, loads, infos = alternate(specs + sh_specs, args.rounds, args.iters, fresh=args.fresh,
+                                       tolerant={n for n, _, _ in sh_specs}, errors=errors)
+        entry = {"preset": a.preset, "image_size": a.image_size, "channels": a.channels or 5, "batch": a.batch,
+                 "seq": a.seq, "horizon": a.horizon, "load_average_1min": loads, "sides": {}}
         for p in ("fp32", "bf16"):
             entry["sides"][p] = our_side(runs[p], infos[p], f"{name} {p}")
             if infos[p].get("precision") != p:
@@ -420,6 +575,21 @@ def compare_precision(args):
         entry["median_s"] = {p: {ph: entry["sides"][p][ph]["median"] for ph in PRECISION_PHASES if ph in entry["sides"][p]}
                              for p in ("fp32", "bf16")}
         print(f"[iteration] {name} speedup fp32/bf16: " + ", ".join(f"{k} {v:.2f}x" for k, v in entry["speedup"].items()))
+        if sh_specs:
+            for n, cmd, _ in sh_specs:
+                precision = cmd[cmd.index("--precision") + 1]
+                entry["sides"][n] = sheeprl_side(n, runs[n], infos.get(n), errors.get(n), precision)
+            entry["sheeprl"] = {"image_size": a.sheeprl_image_size, "channels": 3, "batch": a.batch, "seq": a.seq,
+                                "horizon": a.sheeprl_horizon, "precisions": list(args.sheeprl_precision),
+                                "set": list(args.sheeprl_set or [])}
+            ratios = sheeprl_ratios(entry)
+            entry["ratios_vs_sheeprl"] = ratios
+            result.update({k: v for k, v in ratios.items()})  # one size runs SheepRL: its ratios at the top level
+            result["ratio_sheeprl_size"] = name
+            result["ratio_world_model_target"] = "ratio_world_model_best <= 0.5 (issue 15)"
+            print("[iteration] ours / SheepRL world model: " + (", ".join(
+                f"{k[len('ratio_world_model_'):]} {v:.2f}" for k, v in ratios.items()
+                if k.startswith("ratio_world_model_") and isinstance(v, float)) or "n/a (no SheepRL side ran)"))
         result["sizes"][name] = entry
         result[f"world_model_speedup_{name}"] = entry["speedup"]["world_model"]
         result[f"iteration_speedup_{name}"] = entry["speedup"]["full"]
@@ -488,6 +658,11 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, default=2, help="timed iterations per worker per round")
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--sheeprl", action="store_true", help="also time SheepRL's update (creates .bench_env if missing)")
+    ap.add_argument("--sheeprl-precision", nargs="+", choices=sorted(SHEEPRL_SIDES), default=["32-true"],
+                    help="SheepRL's Fabric precision(s), each its own side alternating with ours (sheeprl_fp32, "
+                         "sheeprl_bf16; one 32-true side outside --precision both is named 'sheeprl' as in issue 8)")
+    ap.add_argument("--sheeprl-set", action="append",
+                    help="extra Hydra override of SheepRL, e.g. algo.compile.enabled=True (its torch.compile)")
     ap.add_argument("--fresh", action="store_true",
                     help="a new process for every turn, so no two benchmark processes are alive at once")
     ap.add_argument("--scaling", action="store_true", help="time over --horizons and --batches instead")
@@ -498,8 +673,9 @@ def main(argv=None):
                     help="our train.precision (default fp32, the issue-8 comparisons); both = fp32 and bf16 "
                          "alternating, with per-phase speedups (issue 15)")
     ap.add_argument("--sizes", nargs="+", choices=sorted(PRECISION_SIZES),
-                    help="with --precision both: measure at these sizes (cpu = cpu preset, 64x64, B 16 x T 16; "
-                         "paper = paper preset, 84x84, B 16 x T 32)")
+                    help="with --precision both: measure at these sizes (cpu = cpu preset, 64x64x5, B 16 x T 16; "
+                         "paper = paper preset, 84x84x5, B 16 x T 32; sheeprl = paper preset at SheepRL's 64x64x3, "
+                         "B 16 x T 32, the only size where --sheeprl runs SheepRL)")
     ap.add_argument("--baseline-root", type=Path, help="also time the package found in this directory (e.g. a "
                     "`git archive` of an older commit), alternating with ours")
     ap.add_argument("--out", type=Path, help="write the JSON here")

@@ -4,7 +4,11 @@ Runs INSIDE the benchmark-only environment (``.bench_env``, made by ``benchmarks
 --sheeprl``); of ``dreamer_sac`` it loads only the standard-library file
 ``dreamer_sac/utils/memory.py`` (by path, for ``--keep-freed-memory``). Sizes are the issue's: batch 16 x 32, 64x64x3 image
 + 125-d vector, CNN 32-64-128-256, RSSM 256 deterministic + 32x32 stochastic, hidden 256, MLPs
-2 x 256, horizon 15, continuous 2-d action, CPU, float32, eager.
+2 x 256, horizon 15, continuous 2-d action, CPU, eager; float32 (``--precision 32-true``, SheepRL's
+default) or bf16 mixed precision (``--precision bf16-mixed``: Lightning Fabric's
+``torch.autocast(dtype=torch.bfloat16)`` around every module call, SheepRL's own setting, e.g. its
+``dreamer_v3_dmc_walker_walk`` experiment), issue 15. Other Hydra overrides with ``--set``, e.g.
+``--set algo.compile.enabled=True`` (SheepRL's ``torch.compile`` of the losses).
 
 SheepRL's ``train()`` calls ``world_model_learning`` then ``behaviour_learning`` (imagination +
 actor + critic) through the module's globals; both are wrapped here with timers, so one call of
@@ -14,6 +18,7 @@ main loop is included in "full".
 Two modes:
 
     .bench_env/bin/python benchmarks/sheeprl_update.py --iters 10            # prints one JSON
+    .bench_env/bin/python benchmarks/sheeprl_update.py --iters 10 --precision bf16-mixed
     .bench_env/bin/python benchmarks/sheeprl_update.py --serve               # worker for iteration.py
 
 ``--serve`` prints one JSON line ``{"ready": ..., "params": ...}``, then answers each stdin line
@@ -30,13 +35,15 @@ import time
 
 OVERRIDES = [
     "exp=dreamer_v3", "env=dummy", "env.id=continuous_dummy", "env.screen_size={size}", "fabric.accelerator=cpu",
-    "fabric.precision=32-true", "algo.per_rank_batch_size={batch}", "algo.per_rank_sequence_length={seq}",
+    "fabric.precision={precision}", "algo.per_rank_batch_size={batch}", "algo.per_rank_sequence_length={seq}",
     "algo.cnn_keys.encoder=[rgb]", "algo.mlp_keys.encoder=[state]", "algo.dense_units=256", "algo.mlp_layers=2",
     "algo.world_model.encoder.cnn_channels_multiplier=32",
     "algo.world_model.recurrent_model.recurrent_state_size=256",
     "algo.world_model.transition_model.hidden_size=256", "algo.world_model.representation_model.hidden_size=256",
     "algo.world_model.stochastic_size=32", "algo.world_model.discrete_size=32", "algo.horizon={horizon}",
 ]
+
+PRECISIONS = ("32-true", "bf16-mixed")  # the two fabric.precision values SheepRL documents for its algorithms
 
 
 def build(args):
@@ -55,7 +62,8 @@ def build(args):
     from sheeprl.utils.utils import dotdict
 
     torch.set_num_threads(args.threads)
-    overrides = [o.format(size=args.image_size, batch=args.batch, seq=args.seq, horizon=args.horizon) for o in OVERRIDES]
+    overrides = [o.format(size=args.image_size, batch=args.batch, seq=args.seq, horizon=args.horizon,
+                          precision=args.precision) for o in OVERRIDES]
     overrides += list(args.set or [])
     with initialize_config_module(config_module="sheeprl.configs", version_base="1.3"):
         cfg = compose(config_name="config", overrides=overrides)
@@ -63,7 +71,7 @@ def build(args):
     # as sheeprl.cli.run_algorithm does with the default metric config (log_level 1): metrics on
     MetricAggregator.disabled = cfg.metric.log_level == 0 or len(cfg.metric.aggregator.metrics) == 0
     torch.set_float32_matmul_precision(cfg.float32_matmul_precision)
-    fabric = Fabric(accelerator="cpu", devices=1, precision="32-true")
+    fabric = Fabric(accelerator="cpu", devices=1, precision=cfg.fabric.precision)
     fabric.seed_everything(cfg.seed)
 
     S, V, A = args.image_size, args.vector_dim, args.action_dim
@@ -133,7 +141,9 @@ def build(args):
         state["step"] += 1
         return {"full": full, "world_model": split["world_model"], "actor_critic": split["actor_critic"]}
 
-    info = {"sheeprl": __import__("sheeprl").__version__, "keep_freed_memory": bool(args.keep_freed_memory), "torch": torch.__version__, "threads": torch.get_num_threads(),
+    plugin = fabric._precision  # what Fabric runs: e.g. MixedPrecision('bf16-mixed') = torch.autocast(bfloat16)
+    info = {"sheeprl": __import__("sheeprl").__version__, "precision": getattr(plugin, "precision", cfg.fabric.precision),
+            "precision_plugin": type(plugin).__name__, "precision_requested": args.precision, "keep_freed_memory": bool(args.keep_freed_memory), "torch": torch.__version__, "threads": torch.get_num_threads(),
             "params": params, "overrides": overrides, "image_size": S, "batch": B, "seq": T, "horizon": args.horizon}
     return step, info
 
@@ -161,6 +171,8 @@ def main(argv=None):
     ap.add_argument("--action-dim", type=int, default=2)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--iters", type=int, default=5)
+    ap.add_argument("--precision", default="32-true", choices=PRECISIONS,
+                    help="Lightning Fabric precision of SheepRL (fabric.precision): 32-true (default) or bf16-mixed")
     ap.add_argument("--set", action="append", help="extra Hydra override")
     ap.add_argument("--serve", action="store_true", help="worker mode (see module docstring)")
     ap.add_argument("--keep-freed-memory", action="store_true",

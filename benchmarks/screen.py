@@ -166,7 +166,9 @@ def markdown(result: dict, title: str, command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(result: dict, path: Path) -> None:
+def plot(result: dict, path: Path, wall_label: str = "wall minutes (as measured; shared machine unless stated)",
+         title: str = "") -> None:
+    """Test return against env steps and against wall minutes, one line per seed, a colour per arm."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -182,12 +184,14 @@ def plot(result: dict, path: Path) -> None:
             if all(m is not None for m in mins):
                 axes[1].plot(mins, rets, color=f"C{i}", alpha=0.8, marker="o", ms=3)
     axes[0].set_xlabel("env steps")
-    axes[1].set_xlabel("wall minutes (as measured; shared machine unless stated)")
+    axes[1].set_xlabel(wall_label)
     axes[0].set_ylabel("test return (deterministic)")
     for ax in axes:
         ax.axhline(THRESHOLD, color="grey", lw=0.8, ls=":")
         ax.grid(alpha=0.3)
     axes[0].legend()
+    if title:
+        fig.suptitle(title, fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -1,12 +1,11 @@
 """Learning benchmark (issues 4 and 12): train the `cpu` preset of Dreamer-SAC and of model-free SAC
-for the same wall-clock budget on this machine, one run at a time (alone), then evaluate checkpoints
-of every run on the 50 test scenarios.
+for the same wall-clock budget on this machine, one run at a time (alone), and evaluate each run's
+checkpoints on the 50 test scenarios right after its training (before the next one starts).
 
     # issue 12's final measurement, 3 seeds x 2 algorithms x 60 min; two runs a session, then commit
-    python benchmarks/learning.py --minutes 60 --seeds 0 1 2 --max-runs 2 --train-only \\
-        --out benchmarks/results/learning_cpu/final
-    # ... the same command again in the next sessions until it trains nothing; then evaluate + summarise
-    python benchmarks/learning.py --minutes 60 --seeds 0 1 2 --skip-train --out benchmarks/results/learning_cpu/final
+    # the small files (benchmarks/results/learning_cpu/README.md); the same command every session
+    python benchmarks/learning.py --minutes 60 --seeds 0 1 2 --algos dreamer-sac sac --max-runs 2 \\
+        --out benchmarks/results/learning_cpu/final --summary benchmarks/results/learning_cpu/summary.json
 
     python benchmarks/learning.py --minutes 40 --parallel  # the old single-seed runs, both algorithms at once
 
@@ -15,28 +14,45 @@ Runs: ``OUT/<algo>_s<seed>/`` with ``--seeds``; without it one run per algorithm
 of one seed next to each other. ``--set`` applies to every run, ``--set-algo ALGO:KEY=VALUE`` to one
 algorithm's runs. The wall-clock budget ends every run (``train.total_steps`` is set out of reach).
 
-Resumable across invocations: a run whose ``train_summary.json`` says it stopped at its wall budget
-(or total steps) is skipped; a run cut off (its directory exists without that file) is trained again
-from scratch with ``--overwrite`` (a wall-time budget cannot be resumed honestly); ``--max-runs N``
-trains at most N runs now. Each trained run leaves ``OUT/<run>.train.json``: the command, the git
-commit of this checkout (with a dirty flag), the load average at its start and end and every minute
-in between, and (trained alone) the CPU seconds of its process tree, so "alone on the machine" can
-be checked. A finished run trained with another ``--minutes`` is refused.
+Per run two small files beside its (git-ignored) directory are what survives a session:
+``OUT/<run>.train.json``, the training record (the command, the git commit of this checkout with a
+dirty flag, the load average at its start and end and every minute in between, and, trained alone,
+the CPU seconds of its process tree, so "alone on the machine" can be checked), and
+``OUT/<run>.evals.json``, its evaluated checkpoints (env steps, training wall time, updates, the
+test metrics), the trainer's stop reason, the time per training phase and how long the evaluation
+took. Every summary is built from these files alone, so a fresh clone with only the committed files
+of earlier sessions trains the remaining runs and writes the complete summary.
 
-Evaluation (not with ``--train-only``) happens afterwards, in processes of its own, two at a time,
-and is not counted in the wall time: checkpoints record the training wall time. At most
-``--max-evals`` evenly spaced checkpoints per finished run are evaluated (the last always); ones
-already evaluated are skipped. Then it writes
+Resumable across invocations, one at a time per OUT (a lock):
+
+- ``skip``: the run's ``.train.json`` and ``.evals.json`` show it finished (stopped at its wall
+  budget or total steps) and its last checkpoint evaluated; its directory may be missing. A run
+  trained with another ``--minutes`` (or evaluated on another ``--episodes``) is refused.
+- ``evaluate``: its directory finished training but ``.evals.json`` is missing or incomplete (e.g.
+  trained with ``--train-only``): evaluated before anything is trained; not counted in ``--max-runs``.
+- ``restart``: cut off (directory without ``train_summary.json``): trained again from scratch with
+  ``--overwrite`` (a wall-time budget cannot be resumed honestly). ``train``: not started (no
+  directory, whatever files it has). ``later``: beyond ``--max-runs N`` (at most N trainings now).
+
+Evaluation (not with ``--train-only``) runs in processes of its own, two at a time, after each
+training and never beside one; it is not counted in the wall time: checkpoints record the training
+wall time. At most ``--max-evals`` evenly spaced checkpoints per run are evaluated (the last
+always); ones already evaluated (``RUN/evals/``) are skipped. After each run's evaluation (and at
+the end) it rewrites, from the per-run files of every run so far (partial summaries name the runs
+still missing):
 
 - ``OUT/learning.json``: per algorithm and seed every evaluated checkpoint (env steps, training wall
   time, updates, test metrics), the time per training phase, the training records; the means over
-  seeds and the differences of the means (95% percentile bootstrap over seeds);
+  seeds and the differences of the means (95% percentile bootstrap over seeds); ``missing``;
 - ``OUT/summary.json`` in issue 12's format (``--summary PATH`` writes a copy): per algorithm
-  ``minutes``, ``preset`` and per seed the LAST checkpoint's ``test_return_mean``, ``success_rate``,
-  ``route_completion_mean`` and ``minutes_to_200`` (training wall minutes at the first evaluated
-  checkpoint whose mean test return is >= 200, else null);
+  ``minutes``, ``preset`` and per evaluated seed the LAST checkpoint's ``test_return_mean``,
+  ``success_rate``, ``route_completion_mean`` and ``minutes_to_200`` (training wall minutes at the
+  first evaluated checkpoint whose mean test return is >= 200, else null);
 - ``OUT/summary.md`` (every seed, the means with intervals, ``<first algo> - <other>``) and
   ``OUT/learning.png`` (one line per seed).
+
+``--train-only`` trains and stops (no evaluation, no summaries: the run directories must then
+survive until a later ``--skip-train``, which evaluates and summarises without training).
 """
 
 from __future__ import annotations
@@ -52,7 +68,7 @@ import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -97,6 +113,11 @@ class Run:
         return self.path.parent / f"{self.name}.train.json"
 
     @property
+    def evals(self) -> Path:
+        """``OUT/<run>.evals.json``: its evaluated checkpoints (beside the run directory, committable)."""
+        return self.path.parent / f"{self.name}.evals.json"
+
+    @property
     def log(self) -> Path:
         return self.path.parent / f"train_{self.name}.log"
 
@@ -106,6 +127,11 @@ def plan_runs(out: Path, algos: Sequence[str], seeds: Optional[Sequence[int]] = 
     if seeds is None:
         return [Run(a, 0, out / a, legacy=True) for a in algos]
     return [Run(a, int(s), out / f"{a}_s{int(s)}") for s in seeds for a in algos]
+
+
+def _finished_why(reason, counters: dict) -> str:
+    wall = counters.get("wall_time")
+    return f"{reason}: {counters.get('step')} env steps in {'?' if wall is None else f'{wall / 60:.1f}'} min"
 
 
 def train_state(run_dir: Path) -> Tuple[str, str]:
@@ -118,47 +144,91 @@ def train_state(run_dir: Path) -> Tuple[str, str]:
             return "cut", f"unreadable {summary.name} ({e})"
         reason = doc.get("stop_reason")
         if reason in FINISHED:
-            c = doc.get("counters") or {}
-            wall = c.get("wall_time")
-            return "done", (f"finished ({reason}: {c.get('step')} env steps in "
-                            f"{'?' if wall is None else f'{wall / 60:.1f}'} min)")
+            return "done", f"finished ({_finished_why(reason, doc.get('counters') or {})})"
         return "cut", f"{summary.name} has stop_reason {reason!r}"
     if run_dir.exists():
         return "cut", f"cut off: {run_dir.name}/ exists without {summary.name}"
     return "new", "not started"
 
 
+def _read_json(path: Path) -> Optional[dict]:
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+def read_record(run: Run) -> Optional[dict]:
+    return _read_json(run.record)
+
+
+def read_evals(run: Run) -> Optional[dict]:
+    return _read_json(run.evals)
+
+
+def files_state(run: Run) -> Tuple[bool, str]:
+    """``(finished, why)`` from the run's committable files alone (its directory is not looked at):
+    finished when ``.evals.json`` says the training stopped at its budget and the last checkpoint
+    was evaluated, and a successful ``.train.json`` is beside it."""
+    ev, rec = read_evals(run), read_record(run)
+    if ev is None:
+        return False, f"no {run.evals.name}" if not run.evals.exists() else f"unreadable {run.evals.name}"
+    reason = ev.get("stop_reason")
+    if reason not in FINISHED:
+        return False, f"{run.evals.name} has stop_reason {reason!r}"
+    if not ev.get("complete"):
+        return False, (f"{run.evals.name}: {len(ev.get('points') or [])} of {len(ev.get('chosen') or [])} "
+                       "checkpoints evaluated, not the last")
+    if rec is None:
+        return False, f"{run.evals.name} without {run.record.name}"
+    if rec.get("returncode") not in (0, None):
+        return False, f"{run.record.name} has returncode {rec.get('returncode')}"
+    return True, (f"finished ({_finished_why(reason, ev.get('counters') or {})}; "
+                  f"{len(ev.get('points') or [])} checkpoints evaluated)")
+
+
 def training_plan(runs: Sequence[Run], max_runs: Optional[int] = None) -> List[Tuple[Run, str, str]]:
-    """``(run, action, why)`` per run: ``skip`` (finished), ``restart`` (cut off: trained again from
-    scratch with --overwrite), ``train`` (not started), ``later`` (beyond ``max_runs`` this time)."""
+    """``(run, action, why)`` per run: ``skip`` (finished and evaluated, by its files), ``evaluate``
+    (its directory finished training, its evaluation is missing or incomplete), ``restart`` (cut off:
+    trained again from scratch with --overwrite), ``train`` (not started: no directory), ``later``
+    (beyond ``max_runs`` trainings this time)."""
     plan, n = [], 0
     for run in runs:
+        finished, files_why = files_state(run)
+        if finished:
+            plan.append((run, "skip", files_why))
+            continue
         state, why = train_state(run.path)
         if state == "done":
-            action = "skip"
-        elif max_runs is not None and n >= max_runs:
-            action = "later"
+            action, why = "evaluate", f"{why}; {files_why}"
         else:
-            action = "restart" if state == "cut" else "train"
-            n += 1
+            if state == "new" and (run.evals.exists() or run.record.exists()):
+                why = f"{why} ({files_why})"
+            if max_runs is not None and n >= max_runs:
+                action = "later"
+            else:
+                action = "restart" if state == "cut" else "train"
+                n += 1
         plan.append((run, action, why))
     return plan
 
 
-def read_record(run: Run) -> Optional[dict]:
-    try:
-        return json.loads(run.record.read_text())
-    except (OSError, ValueError):
-        return None
-
-
-def check_budgets(plan, minutes: float) -> None:
-    """Refuse finished runs whose training record names another wall budget than ``minutes``."""
+def check_budgets(plan, minutes: float, episodes: Optional[int] = None) -> None:
+    """Refuse finished runs whose training record names another wall budget than ``minutes``, or
+    whose evaluations used another number of test episodes than ``episodes``."""
     for run, action, _ in plan:
-        rec = read_record(run) if action == "skip" else None
+        if action not in ("skip", "evaluate"):
+            continue
+        rec = read_record(run)
         if rec is not None and rec.get("minutes") is not None and float(rec["minutes"]) != float(minutes):
             raise SystemExit(f"{run.path} was trained with --minutes {rec['minutes']}, this invocation asks for "
                              f"{minutes}: use another --out, or the same --minutes")
+        ev = read_evals(run) if action == "skip" else None
+        if (ev is not None and episodes is not None and ev.get("episodes") is not None
+                and int(ev["episodes"]) != int(episodes)):
+            raise SystemExit(f"{run.evals} was evaluated with --episodes {ev['episodes']}, this invocation asks for "
+                             f"{episodes}: use another --out, or the same --episodes")
 
 
 def train_command(run: Run, minutes: float, checkpoint_every: int, sets: Sequence[str]) -> list:
@@ -188,13 +258,14 @@ def parse_algo_sets(specs: Sequence[str], algos: Sequence[str]) -> Dict[str, Lis
 
 
 # ------------------------------------------------------------------------------ training
-def git_commit(root: Path = ROOT, exclude: Optional[Path] = None) -> dict:
+def git_commit(root: Path = ROOT, exclude=None) -> dict:
     """``{"commit": HEAD, "dirty": bool, "dirty_files": [...]}`` of ``root`` (tracked files only;
-    ``exclude``, the output folder, does not count: the benchmark itself writes there)."""
+    ``exclude``, a path or paths: the output folder and the --summary copy, does not count: the
+    benchmark itself writes there, also between the runs of one invocation)."""
     spec = ["--", "."]
-    if exclude is not None:
+    for path in ([] if exclude is None else [exclude] if isinstance(exclude, (str, Path)) else exclude):
         try:
-            spec.append(f":(exclude){Path(exclude).resolve().relative_to(Path(root).resolve())}")
+            spec.append(f":(exclude){Path(path).resolve().relative_to(Path(root).resolve())}")
         except ValueError:
             pass
     try:
@@ -215,12 +286,14 @@ def _load() -> List[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
-def train_batch(jobs: Sequence[Tuple[Run, list]], minutes: float, out: Path, sample_s: float = 60.0) -> List[dict]:
+def train_batch(jobs: Sequence[Tuple[Run, list]], minutes: float, out: Path, sample_s: float = 60.0,
+                exclude=None) -> List[dict]:
     """Start the ``(run, command)`` jobs together, wait for all, write each run's training record
     (``OUT/<run>.train.json``) and return the records. The load average is read at the start, at
     each job's end and every ``sample_s`` seconds; a job trained alone also gets the CPU seconds of
-    its process tree (trainer + simulator worker). Killing the benchmark stops its jobs."""
-    commit, machine = git_commit(ROOT, out), _machine()
+    its process tree (trainer + simulator worker). Killing the benchmark stops its jobs. ``exclude``:
+    the paths the dirty flag ignores (default ``out``)."""
+    commit, machine = git_commit(ROOT, out if exclude is None else exclude), _machine()
     started, t0, load0 = _now(), time.time(), _load()
     usage0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     logs = [open(run.log, "w") for run, _ in jobs]
@@ -286,22 +359,31 @@ def _signal_group(p: subprocess.Popen, sig: int) -> None:
 
 
 def train(plan, minutes: float, checkpoint_every: int, sets: Sequence[str], algo_sets: Dict[str, List[str]],
-          parallel: bool, out: Path) -> float:
-    """Train the plan's ``train``/``restart`` runs, one at a time (or all at once with ``parallel``);
-    returns the seconds spent. Stops at the first failed run."""
+          parallel: bool, out: Path, after: Optional[Callable[[List[Run]], None]] = None, exclude=None) -> float:
+    """Train the plan's ``train``/``restart`` runs, one at a time (or all at once with ``parallel``),
+    calling ``after(runs)`` after each batch (the evaluation: before the next training starts);
+    returns the seconds spent training. Stops at the first failed run. A run's old ``.evals.json``
+    (of an earlier training) is removed when it starts."""
     todo = [(run, train_command(run, minutes, checkpoint_every, [*sets, *algo_sets.get(run.algo, [])]))
             for run, action, _ in plan if action in ("train", "restart")]
     batches = ([todo] if parallel else [[job] for job in todo]) if todo else []
-    t0 = time.time()
+    seconds = 0.0
     for batch in batches:
         names = ", ".join(r.name for r, _ in batch)
+        for run, _ in batch:
+            run.evals.unlink(missing_ok=True)
         print(f"[learning] {_now()} training {names} ({minutes:g} min; load average {_load()})", flush=True)
-        for rec, (run, cmd) in zip(train_batch(batch, minutes, out), batch):
+        t0 = time.time()
+        records = train_batch(batch, minutes, out, exclude=exclude)
+        seconds += time.time() - t0
+        for rec, (run, cmd) in zip(records, batch):
             print(f"[learning] {run.name}: exit {rec['returncode']} after {rec['seconds'] / 60:.1f} min; load average "
                   f"{rec['load_start']} -> {rec['load_end']}; cpu/wall {rec['cpu_per_wall']}", flush=True)
             if rec["returncode"] != 0:
                 raise SystemExit(f"command failed ({rec['returncode']}): {' '.join(cmd)}; see {run.log}")
-    return time.time() - t0
+        if after is not None:
+            after([run for run, _ in batch])
+    return seconds
 
 
 # ------------------------------------------------------------------------------ evaluation
@@ -350,6 +432,44 @@ def evaluate(jobs: Sequence[Tuple[list, Path]], at_once: int = 2) -> None:
                 raise SystemExit(f"command failed ({code}): {' '.join(cmd)}; see {target / 'eval.log'}")
 
 
+def build_evals(run: Run, max_evals: int, episodes: int) -> dict:
+    """The content of ``OUT/<run>.evals.json`` from the run directory: the trainer's stop reason and
+    counters, the chosen checkpoints and the evaluated ones' points, ``complete`` (the last chosen
+    checkpoint is evaluated), the time per training phase. Everything a summary needs of the run."""
+    summary = _read_json(RunDir(run.path).summary) or {}
+    cfg = _read_json(RunDir(run.path).config) or {}
+    chosen = chosen_checkpoints(run.path, max_evals)
+    points = [p for p in (checkpoint_point(run.path, c) for c in chosen) if p is not None]
+    complete = bool(points) and points[-1]["checkpoint"] == chosen[-1].name
+    c = summary.get("counters") or {}
+    return {"run": run.name, "algo": run.algo, "seed": run.seed, "preset": cfg.get("preset"),
+            "stop_reason": summary.get("stop_reason"),
+            "counters": {k: c.get(k) for k in ("step", "wall_time", "updates", "episodes")},
+            "checkpoints": len(checkpoints(run.path)), "max_evals": max_evals, "episodes": episodes,
+            "chosen": [ckpt.name for ckpt in chosen], "complete": complete, "points": points,
+            "time_per_phase_s": phase_times(run.path)}
+
+
+def evaluate_run(run: Run, max_evals: int, episodes: int, exclude=None) -> dict:
+    """Evaluate the run's chosen checkpoints not evaluated yet (two processes at a time), then write
+    ``OUT/<run>.evals.json`` (with how long this evaluation took) and return its content."""
+    jobs = evaluation_jobs([run], max_evals, episodes)
+    old = read_evals(run) or {}
+    print(f"[learning] {_now()} evaluating {len(jobs)} checkpoints of {run.name} ({episodes} episodes each; "
+          f"load average {_load()})", flush=True)
+    started, t0, load0 = _now(), time.time(), _load()
+    evaluate(jobs)
+    info = {"started": started, "ended": _now(), "seconds": round(time.time() - t0, 1), "jobs": len(jobs),
+            "at_once": 2, "load_start": load0, "load_end": _load()}
+    doc = {**build_evals(run, max_evals, episodes),
+           "evaluation": info if jobs or not old.get("evaluation") else old["evaluation"],
+           "written": _now(), "code": git_commit(ROOT, exclude if exclude is not None else run.path.parent)}
+    atomic_write_json(run.evals, json_safe(doc))
+    print(f"[learning] {run.name}: {len(doc['points'])} checkpoints evaluated in {info['seconds'] / 60:.1f} min "
+          f"({'complete' if doc['complete'] else 'NOT complete'}) -> {run.evals}", flush=True)
+    return doc
+
+
 # ------------------------------------------------------------------------------ results
 def phase_times(run_dir: Path) -> dict:
     """Mean seconds per training iteration of each phase, and env/act seconds per env step."""
@@ -380,21 +500,28 @@ def checkpoint_point(run_dir: Path, ckpt: Path) -> Optional[dict]:
             "episodes": ev["summary"].get("episodes"), **{k: ev["summary"].get(k) for k in POINT_KEYS}}
 
 
-def collect_run(run: Run, max_evals: int) -> dict:
-    """One run's entry of learning.json: its evaluated checkpoints, the last one's evaluation
-    (``final``; None until the last checkpoint is evaluated) and minutes to 200."""
-    state, why = train_state(run.path)
-    chosen = chosen_checkpoints(run.path, max_evals) if state == "done" else []
-    points = [p for p in (checkpoint_point(run.path, c) for c in chosen) if p is not None]
-    final = points[-1] if points and chosen and points[-1]["checkpoint"] == chosen[-1].name else None
-    try:
-        cfg = json.loads(RunDir(run.path).config.read_text())
-    except (OSError, ValueError):
-        cfg = {}
-    return {"run": run.name, "seed": run.seed, "preset": cfg.get("preset"), "state": state, "state_why": why,
-            "checkpoints": len(checkpoints(run.path)), "evaluated": len(points), "to_evaluate": len(chosen),
+def collect_run(run: Run) -> dict:
+    """One run's entry of learning.json, from its files (``.evals.json``, ``.train.json``) alone: the
+    evaluated checkpoints, the last one's evaluation (``final``; None until the last chosen checkpoint
+    is evaluated) and minutes to 200. ``state``: ``done`` (evaluated after a finished training),
+    ``trained`` (its directory here finished, not evaluated yet), ``cut``, ``new``."""
+    ev, rec = read_evals(run), read_record(run)
+    if ev is not None and ev.get("stop_reason") in FINISHED:
+        state, why = "done", files_state(run)[1]
+        points = list(ev.get("points") or [])
+        final = points[-1] if points and ev.get("complete") else None
+    else:
+        state, why = train_state(run.path)
+        if state == "done":
+            state, why = "trained", f"trained ({why}), not evaluated yet"
+        elif state == "new":
+            why = "not trained yet"
+        ev, points, final = {}, [], None  # an .evals.json of an unfinished training says nothing
+    return {"run": run.name, "seed": run.seed, "preset": ev.get("preset"), "state": state, "state_why": why,
+            "checkpoints": ev.get("checkpoints"), "evaluated": len(points), "to_evaluate": len(ev.get("chosen") or []),
             "points": points, "final": final, "minutes_to_200": screen.minutes_to(points, THRESHOLD),
-            "time_per_phase_s": phase_times(run.path), "training": read_record(run)}
+            "time_per_phase_s": ev.get("time_per_phase_s") or {}, "evaluation": ev.get("evaluation"),
+            "training": rec}
 
 
 def _values(seeds: dict, key: str, only=None) -> Tuple[List[str], np.ndarray]:
@@ -437,11 +564,19 @@ def differences(algos: dict) -> dict:
     return out
 
 
-def collect(runs: Sequence[Run], max_evals: int) -> dict:
+def collect(runs: Sequence[Run]) -> dict:
+    """Every run's entry (from its files), the means over seeds, the differences, and ``missing``:
+    ``{run: why}`` of the runs without a final evaluation yet."""
     algos: Dict[str, dict] = {}
+    missing = {}
     for run in runs:
-        algos.setdefault(run.algo, {"seeds": {}})["seeds"][str(run.seed)] = collect_run(run, max_evals)
-    return {"algos": algos, "means": means(algos), "differences": differences(algos)}
+        entry = collect_run(run)
+        algos.setdefault(run.algo, {"seeds": {}})["seeds"][str(run.seed)] = entry
+        if entry["final"] is None:
+            missing[run.name] = (entry["state_why"] if entry["state"] != "done" else
+                                 f"evaluated {entry['evaluated']} of {entry['to_evaluate']} checkpoints, not the last")
+    return {"algos": algos, "means": means(algos), "differences": differences(algos), "runs": len(runs),
+            "missing": missing}
 
 
 def screen_view(result: dict) -> dict:
@@ -473,10 +608,17 @@ def summary_markdown(result: dict) -> str:
              f"Machine: {result['machine']}. Deterministic policy on the {result['episodes']} test scenarios; "
              f"the last checkpoint of each run (at its wall budget) gives its numbers; minutes to {THRESHOLD:g}: training wall "
              f"time of the first evaluated checkpoint reaching it (at most {result['max_evals']} evenly spaced checkpoints "
-             f"evaluated per run). Evaluation is not counted in the wall time.", "",
-             "| algo | seed | env steps | updates | wall min | test return | success | crash | route completion | "
-             f"min to {THRESHOLD:g} | trained | load avg (1 min): start → end (median each minute) | cpu/wall | commit |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|---:|---|"]
+             f"evaluated per run). Evaluation is not counted in the wall time.", ""]
+    missing, n_runs = result.get("missing") or {}, result.get("runs")
+    if missing:
+        lines += [f"**Partial: {n_runs - len(missing) if n_runs is not None else '?'} of "
+                  f"{'?' if n_runs is None else n_runs} runs evaluated; missing: "
+                  + "; ".join(f"{name} ({why})" for name, why in missing.items()) + ".**", ""]
+    elif n_runs is not None:
+        lines += [f"All {n_runs} run{'s' if n_runs != 1 else ''} trained and evaluated.", ""]
+    lines += ["| algo | seed | env steps | updates | wall min | test return | success | crash | route completion | "
+              f"min to {THRESHOLD:g} | trained | load avg (1 min): start → end (median each minute) | cpu/wall | commit |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|---:|---|"]
     commits = set()
     for algo, data in result["algos"].items():
         for seed, e in data["seeds"].items():
@@ -530,12 +672,14 @@ def summary_markdown(result: dict) -> str:
                              f"{100 * x['mean']:+.0f} [{100 * x['low']:+.0f}, {100 * x['high']:+.0f}] pp")
             lines.append(f"| {name} | {', '.join(r['seeds'])} | " + " | ".join(cells) + " |")
     lines += ["", "## Every evaluated checkpoint (env steps: test return / success at training wall minutes)", "",
-              "| algo | seed | checkpoints |", "|---|---:|---|"]
+              "| algo | seed | checkpoints | evaluation (wall min, after the training) |", "|---|---:|---|---:|"]
     for algo, data in result["algos"].items():
         for seed, e in data["seeds"].items():
             cells = "; ".join(f"{p['step']:,}: {p['return_mean']:.1f} / {_pct(p['success_rate'])} at "
                               f"{_f(p['minutes'])} min" for p in e["points"])
-            lines.append(f"| {algo} | {seed} | {cells or '—'} |")
+            ev = e.get("evaluation") or {}
+            took = "—" if ev.get("seconds") is None else f"{ev['seconds'] / 60:.1f} ({ev.get('jobs')} checkpoints)"
+            lines.append(f"| {algo} | {seed} | {cells or '—'} | {took} |")
     notes = []
     if len(commits) > 1:
         notes.append(f"the runs were trained at different commits ({', '.join(sorted(commits))})")
@@ -544,8 +688,8 @@ def summary_markdown(result: dict) -> str:
     if any((e["training"] or {}).get("alone") is False for d in result["algos"].values() for e in d["seeds"].values()):
         notes.append("some runs were trained in parallel with others (`--parallel`): their wall times are not 'alone'")
     lines += ["", "Plot: [learning.png](learning.png); data: [learning.json](learning.json), "
-              "[summary.json](summary.json). A run trained alone uses about "
-              "2 cores (trainer + simulator worker): a load average well above its cpu/wall means something else ran "
+              "[summary.json](summary.json), per run `<run>.train.json` and `<run>.evals.json`. A run trained "
+              "alone uses about 2 cores (trainer + simulator worker): a load average well above its cpu/wall means something else ran "
               "(the start value also holds the decay of the previous run's load)."]
     if notes:
         lines += ["", "**Caveats:** " + "; ".join(notes) + "."]
@@ -638,8 +782,10 @@ def main(argv=None) -> None:
     p.add_argument("--set", action="append", default=[], help="extra config override for every run")
     p.add_argument("--set-algo", action="append", default=[], metavar="ALGO:KEY=VALUE",
                    help="extra config override for one algorithm's runs (repeatable)")
-    p.add_argument("--skip-train", action="store_true", help="train nothing: only evaluate and summarise")
-    p.add_argument("--train-only", action="store_true", help="train, then stop (no evaluation, no summary files)")
+    p.add_argument("--skip-train", action="store_true", help="train nothing: only evaluate the trained runs not "
+                   "evaluated yet and summarise")
+    p.add_argument("--train-only", action="store_true", help="train, then stop (no evaluation, no summary files: "
+                   "the run directories must survive until a --skip-train)")
     p.add_argument("--dry-run", action="store_true", help="print what would be trained, skipped or restarted")
     p.add_argument("--max-evals", type=int, default=4, help="evaluate at most this many checkpoints per run "
                    "(evenly spaced, the last one always included)")
@@ -667,27 +813,49 @@ def main(argv=None) -> None:
 
 def _print_plan(args, runs: List[Run]):
     plan = training_plan(runs, 0 if args.skip_train else args.max_runs)
-    check_budgets(plan, args.minutes)
+    check_budgets(plan, args.minutes, args.episodes)
     for run, action, why in plan:
+        if action == "evaluate" and args.train_only:
+            action, why = "skip", f"{why}; --train-only: not evaluated"
         print(f"[learning] {run.name}: {action} ({why})", flush=True)
     return plan
 
 
-def run_and_summarise(args, out: Path, runs: List[Run], plan, algo_sets: Dict[str, List[str]]) -> None:
-    train_s = train(plan, args.minutes, args.checkpoint_every, args.set, algo_sets, args.parallel, out)
-    if args.train_only:
-        for run, action, why in training_plan(runs):
-            print(f"[learning] {run.name}: {why if action == 'skip' else f'to train ({why})'}", flush=True)
-        return
-    done = [r for r in runs if train_state(r.path)[0] == "done"]
-    jobs = evaluation_jobs(done, args.max_evals, args.episodes)
-    print(f"[learning] {_now()} evaluating {len(jobs)} checkpoints of {len(done)} finished runs", flush=True)
-    evaluate(jobs)
+def write_summaries(args, out: Path, runs: List[Run], algo_sets: Dict[str, List[str]], exclude=None) -> dict:
+    """learning.json, summary.json (and the --summary copy), summary.md and learning.png from the
+    per-run files of ``runs`` (whatever exists so far)."""
     result = {"minutes": args.minutes, "preset": "cpu", "episodes": args.episodes, "max_evals": args.max_evals,
               "seeds": args.seeds, "sets": args.set, "algo_sets": algo_sets, "parallel": args.parallel,
-              "train_seconds_this_invocation": train_s, "machine": _machine(), "written": _now(),
-              "code": git_commit(ROOT, out), **collect(runs, args.max_evals)}
+              "machine": _machine(), "written": _now(), "code": git_commit(ROOT, exclude if exclude else out),
+              **collect(runs)}
     write_results(result, out, Path(args.summary) if args.summary else None)
+    done = result["runs"] - len(result["missing"])
+    print(f"[learning] {_now()} summaries written from {done} of {result['runs']} evaluated runs"
+          + (f" (missing: {', '.join(result['missing'])})" if result["missing"] else ""), flush=True)
+    return result
+
+
+def run_and_summarise(args, out: Path, runs: List[Run], plan, algo_sets: Dict[str, List[str]]) -> None:
+    """Evaluate the trained-but-unevaluated runs first, then train the rest one at a time, each
+    evaluated right after its training (before the next starts), the summaries rewritten after each
+    evaluation. ``--train-only``: train, nothing else."""
+    exclude = [out] + ([Path(args.summary)] if args.summary else [])
+
+    def evaluate_and_summarise(batch: List[Run]) -> None:
+        for run in batch:
+            evaluate_run(run, args.max_evals, args.episodes, exclude)
+            write_summaries(args, out, runs, algo_sets, exclude)
+
+    if not args.train_only:
+        evaluate_and_summarise([run for run, action, _ in plan if action == "evaluate"])
+    train(plan, args.minutes, args.checkpoint_every, args.set, algo_sets, args.parallel, out,
+          after=None if args.train_only else evaluate_and_summarise, exclude=exclude)
+    if args.train_only:
+        for run, action, why in training_plan(runs):
+            status = why if action in ("skip", "evaluate") else f"to train ({why})"
+            print(f"[learning] {run.name}: {status}", flush=True)
+        return
+    write_summaries(args, out, runs, algo_sets, exclude)
     print((out / "summary.md").read_text())
 
 

@@ -210,11 +210,26 @@ def ray_fake_runner(argv, log_path):  # module level: Ray workers import it by n
     return fake_cli(argv, log_path)
 
 
+def start_ray(ray, tries: int = 2) -> None:
+    """ray.init, retried once: Ray waits a hard-coded 30 s for its raylet to register, which an
+    overloaded machine can miss (seen at load average ~9 with the suite at nice 19). Not our code;
+    a second failure skips with the reason instead of failing the suite."""
+    for attempt in range(tries):
+        try:
+            ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+            return
+        except Exception as exc:  # ray raises a bare Exception for this
+            if "timed out during startup" not in str(exc):
+                raise
+            ray.shutdown()
+    pytest.skip("Ray's node did not start within its 30 s startup wait twice (machine overloaded)")
+
+
 def test_ray_backend_runs_the_same_commands_as_ray_tasks(tmp_path, monkeypatch):
     ray = pytest.importorskip("ray")
     tests_dir = str(Path(__file__).parent)
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([tests_dir] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
-    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    start_ray(ray)
     try:
         data = run_grid("horizon", tmp_path, opts(seeds=1, backend="ray"), runner=ray_fake_runner)
     finally:

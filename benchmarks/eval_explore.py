@@ -1,0 +1,64 @@
+"""Issue 12, cause 6 probe: the same checkpoint evaluated with its deterministic policy
+(``tanh(mean)``, what every evaluation reports) and with its exploring policy (sampled actions,
+what collected the training data), on the same test scenarios.
+
+    python benchmarks/eval_explore.py CKPT [CKPT ...] --episodes 50 --out benchmarks/results/learning_cpu/eval_explore.json
+
+The sampled policy is seeded (``torch.manual_seed(0)`` before each checkpoint) so a rerun repeats it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import torch  # noqa: E402
+
+from dreamer_sac.training.evaluation import evaluate, make_eval_task  # noqa: E402
+from dreamer_sac.training.run import load_agent  # noqa: E402
+
+KEYS = ("return_mean", "success_rate", "crash_rate", "out_of_road_rate", "avg_speed_kmh", "route_completion_mean")
+
+
+class Exploring:
+    """The agent with ``act(..., explore=True)`` whatever the caller asks (the behaviour policy)."""
+
+    def __init__(self, agent):
+        self._agent = agent
+
+    def __getattr__(self, name):
+        return getattr(self._agent, name)
+
+    def act(self, *args, explore: bool = False, **kw):
+        return self._agent.act(*args, explore=True, **kw)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoints", nargs="+")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--out", required=True)
+    args = p.parse_args(argv)
+    out = {"what": "deterministic vs exploring (sampled) policy of the same checkpoint, same test scenarios",
+           "command": "python benchmarks/eval_explore.py " + " ".join(sys.argv[1:]), "results": {}}
+    for ckpt in args.checkpoints:
+        cfg, agent, step, _ = load_agent(ckpt)
+        torch.set_num_threads(1)
+        task = make_eval_task(cfg.env, "test")
+        row = {"step": step}
+        for mode, pol in (("deterministic", agent), ("exploring", Exploring(agent))):
+            torch.manual_seed(0)
+            res = evaluate(pol, task, args.episodes, timeout=cfg.train.env_timeout, worker_name=f"eval-{mode}")
+            row[mode] = {k: res["summary"].get(k) for k in KEYS}
+            print(ckpt, mode, {k: round(v, 3) for k, v in row[mode].items()}, flush=True)
+        out["results"][ckpt] = row
+        Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

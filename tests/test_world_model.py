@@ -516,3 +516,36 @@ def test_paper_size_parameter_count():
     assert wm.feature_dim == 1280 and wm.embed_dim == 6400 + 256
     assert n == 14_771_972, n  # documented in docs/world_model.md
     assert wm.image_decoder(torch.zeros(1, 1280)).shape == (1, 5, 84, 84)
+
+
+def test_terminal_weight_weights_terminal_rows_in_reward_and_cont_losses():
+    """world_model.terminal_weight = w: the reward/continue losses are the mean over transition rows
+    with weight w on terminated rows and 1 elsewhere, Σ m_i l_i / Σ m_i (hand-computed from the
+    per-row losses); the image loss and the metrics are unweighted; w = 1 is the plain mean."""
+    import torch.nn.functional as F
+
+    bt = batch(seed=2)
+    term = torch.zeros(B, T)
+    term[0, 1] = term[1, 4] = 1.0  # two terminated rows that carry a transition (valid there)
+    bt = bt.replace(terminated=term * (1.0 - bt.is_last))
+    assert (bt.terminated * bt.valid).sum() == 2
+    w1 = small_model(seed=1)
+    randomize_zero_heads(w1)
+    w5 = small_model(seed=1, terminal_weight=5.0)
+    w5.load_state_dict(w1.state_dict())
+    torch.manual_seed(0)
+    l1, _, m1 = w1.loss(bt)
+    torch.manual_seed(0)
+    l5, _, m5 = w5.loss(bt)
+    with torch.no_grad():
+        torch.manual_seed(0)
+        post, _ = w1.observe(bt.image, bt.vector, bt.action, bt.is_first)
+        x = w1._head_input(w1.feature(post), bt.action)
+        bce = F.binary_cross_entropy_with_logits(w1.cont_head(x).squeeze(-1), bt.cont, reduction="none")
+    valid = bt.valid
+    weight = valid * (1.0 + 4.0 * bt.terminated)
+    assert torch.allclose(l1["cont"], (bce * valid).sum() / valid.sum(), rtol=1e-5)
+    assert torch.allclose(l5["cont"], (bce * weight).sum() / weight.sum(), rtol=1e-5)
+    assert not torch.allclose(l5["cont"], l1["cont"]) and not torch.allclose(l5["r_term"], l1["r_term"])
+    assert torch.allclose(l5["image"], l1["image"])  # only the reward/continue heads are weighted
+    assert m5["cont_acc"] == pytest.approx(m1["cont_acc"]) and m5["reward_mae"] == pytest.approx(m1["reward_mae"])

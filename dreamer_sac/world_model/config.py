@@ -55,6 +55,13 @@ class WorldModelConfig:
     reward_lane_scale: float = field(default=1.0, metadata={"range": ">= 0", "help": "lambda_2 of paper Eq. 16: scale of the R_lane MSE."})
     reward_term_scale: float = field(default=1.0, metadata={"range": ">= 0", "help": "lambda_3 of paper Eq. 16: scale of the R_term two-hot cross-entropy."})
     cont_loss_scale: float = field(default=1.0, metadata={"range": ">= 0", "help": "Scale of the continue head's Bernoulli NLL."})
+    terminal_weight: float = field(
+        default=1.0,
+        metadata={"range": ">= 1", "help": "Weight of the rows that end an episode (terminated_t = 1: crash, "
+                                            "out of road, arrival) in the reward-head and continue-head losses, "
+                                            "a weighted mean over the transition rows; 1 = every row alike (the "
+                                            "paper; DreamerV3). Issue 12 causes 6/7: ~1-2% of rows terminate and the "
+                                            "trained heads miss vehicle crashes and arrivals. Not measured yet."})
     # --- two-hot bins (symlog space) -------------------------------------------------------------
     reward_bins: int = field(default=255, metadata={"range": ">= 2", "help": "Number of two-hot bins of the R_term head."})
     bins_low: float = field(default=-20.0, metadata={"help": "Lowest bin, in symlog space."})

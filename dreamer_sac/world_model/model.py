@@ -262,12 +262,17 @@ class WorldModel(nn.Module):
         raw["image"] = F.mse_loss(self.image_decoder(inp["decoder"]), target, reduction="sum") / lead.numel()
         raw["vector"] = (self.vector_decoder(inp["decoder"]) - symlog(b.vector)).pow(2).sum(-1).mean()
 
-        # reward (Eq. 16) and continue heads read (s_t, a_t); masked to rows carrying a transition
-        mask = b.valid
+        # reward (Eq. 16) and continue heads read (s_t, a_t); masked to rows carrying a transition,
+        # terminal rows weighted by world_model.terminal_weight (1 = the paper's plain mean)
+        valid = b.valid
+        mask = valid if cfg.terminal_weight == 1.0 else valid * (1.0 + (cfg.terminal_weight - 1.0) * b.terminated)
         denom = mask.sum().clamp(min=1.0)
 
         def masked_mean(x: torch.Tensor) -> torch.Tensor:
             return (x * mask).sum() / denom
+
+        def valid_mean(x: torch.Tensor) -> torch.Tensor:  # the metrics: every transition row alike
+            return (x * valid).sum() / valid.sum().clamp(min=1.0)
 
         # one loss per declared reward part: MSE, or two-hot cross-entropy (paper Eq. 16 for the three)
         reward_out = self._reward_outputs(self._head_input(inp["reward"], b.action))
@@ -297,8 +302,8 @@ class WorldModel(nn.Module):
             mt["post_entropy"] = self.rssm.entropy(post).mean()
             mt["prior_entropy"] = self.rssm.entropy(prior).mean()
             r_pred = sum_parts(self._expected_rewards(reward_out))
-            mt["reward_mae"] = masked_mean((r_pred - b.reward).abs())
-            mt["cont_acc"] = masked_mean(((cont_logit > 0).float() == cont_target).float())
+            mt["reward_mae"] = valid_mean((r_pred - b.reward).abs())
+            mt["cont_acc"] = valid_mean(((cont_logit > 0).float() == cont_target).float())
         return losses, post, mt
 
     @staticmethod

@@ -41,6 +41,19 @@ def batch(seed: int = 0, **kw):
     return random_sequence_batch(B, T, IMG, VEC, ACT, seed=seed, **kw)
 
 
+def twin(wm: WorldModel, **kw) -> WorldModel:
+    """A model with ``wm``'s weights and other config fields ``kw`` (loss settings)."""
+    other = small_model(**kw)
+    other.load_state_dict(wm.state_dict())
+    return other
+
+
+def seeded_loss(wm: WorldModel, bt, seed: int = 0):
+    """``wm.loss(bt)`` with the latent samples drawn from ``seed``, so twins see the same samples."""
+    torch.manual_seed(seed)
+    return wm.loss(bt)
+
+
 # ------------------------------------------------------------------------------------------------
 # config
 # ------------------------------------------------------------------------------------------------
@@ -383,14 +396,10 @@ def test_loss_keys_scales_and_masking():
     assert isinstance(metrics["total_loss"], float) and abs(metrics["total_loss"] - losses["total"].item()) < 1e-4
     assert post.batch_shape == (B, T)
     # scales multiply the raw terms exactly
-    wm2 = small_model(seed=1, image_loss_scale=2.0, reward_term_scale=3.0, kl_rep_scale=0.7, free_nats=0.0)
-    wm2.load_state_dict(wm.state_dict())
-    wm0 = small_model(seed=1, free_nats=0.0)
-    wm0.load_state_dict(wm.state_dict())
-    torch.manual_seed(0)
-    l2, _, _ = wm2.loss(bt)
-    torch.manual_seed(0)
-    l0, _, _ = wm0.loss(bt)
+    wm2 = twin(wm, image_loss_scale=2.0, reward_term_scale=3.0, kl_rep_scale=0.7, free_nats=0.0)
+    wm0 = twin(wm, free_nats=0.0)
+    l2, _, _ = seeded_loss(wm2, bt)
+    l0, _, _ = seeded_loss(wm0, bt)
     assert torch.allclose(l2["image"], 2.0 * l0["image"]) and torch.allclose(l2["r_term"], 3.0 * l0["r_term"])
     assert torch.allclose(l2["kl_rep"], 0.7 / 0.1 * l0["kl_rep"])
     # image loss = per-pixel squared error summed over (C,H,W), mean over (B,T)
@@ -403,8 +412,7 @@ def test_loss_keys_scales_and_masking():
     # reward / cont losses ignore is_last rows (no transition there)
     bt2 = bt.replace(r_eff=bt.r_eff + 50.0 * bt.is_last, r_term=bt.r_term + 40.0 * bt.is_last,
                     terminated=torch.where(bt.is_last.bool(), 1.0, bt.terminated))
-    torch.manual_seed(0)
-    l3, _, _ = wm0.loss(bt2)
+    l3, _, _ = seeded_loss(wm0, bt2)
     for k in ("r_eff", "r_term", "cont"):
         assert torch.allclose(l3[k], l0[k]), k
     # the reward heads read the action a_t
@@ -531,12 +539,9 @@ def test_terminal_weight_weights_terminal_rows_in_reward_and_cont_losses():
     assert (bt.terminated * bt.valid).sum() == 2
     w1 = small_model(seed=1)
     randomize_zero_heads(w1)
-    w5 = small_model(seed=1, terminal_weight=5.0)
-    w5.load_state_dict(w1.state_dict())
-    torch.manual_seed(0)
-    l1, _, m1 = w1.loss(bt)
-    torch.manual_seed(0)
-    l5, _, m5 = w5.loss(bt)
+    w5 = twin(w1, terminal_weight=5.0)
+    l1, _, m1 = seeded_loss(w1, bt)
+    l5, _, m5 = seeded_loss(w5, bt)
     with torch.no_grad():
         torch.manual_seed(0)
         post, _ = w1.observe(bt.image, bt.vector, bt.action, bt.is_first)

@@ -21,21 +21,8 @@ import torch  # noqa: E402
 
 from dreamer_sac.training.evaluation import evaluate, make_eval_task  # noqa: E402
 from dreamer_sac.training.run import load_agent  # noqa: E402
+from screen import KEYS  # noqa: E402  (the screens' metrics; this script sits beside screen.py)
 
-KEYS = ("return_mean", "success_rate", "crash_rate", "out_of_road_rate", "avg_speed_kmh", "route_completion_mean")
-
-
-class Exploring:
-    """The agent with ``act(..., explore=True)`` whatever the caller asks (the behaviour policy)."""
-
-    def __init__(self, agent):
-        self._agent = agent
-
-    def __getattr__(self, name):
-        return getattr(self._agent, name)
-
-    def act(self, *args, explore: bool = False, **kw):
-        return self._agent.act(*args, explore=True, **kw)
 
 
 def main(argv=None) -> None:
@@ -51,9 +38,10 @@ def main(argv=None) -> None:
         torch.set_num_threads(1)
         task = make_eval_task(cfg.env, "test")
         row = {"step": step}
-        for mode, pol in (("deterministic", agent), ("exploring", Exploring(agent))):
+        for mode, explore in (("deterministic", False), ("exploring", True)):
             torch.manual_seed(0)
-            res = evaluate(pol, task, args.episodes, timeout=cfg.train.env_timeout, worker_name=f"eval-{mode}")
+            res = evaluate(agent, task, args.episodes, timeout=cfg.train.env_timeout, worker_name=f"eval-{mode}",
+                           explore=explore)
             row[mode] = {k: res["summary"].get(k) for k in KEYS}
             print(ckpt, mode, {k: round(v, 3) for k, v in row[mode].items()}, flush=True)
         out["results"][ckpt] = row

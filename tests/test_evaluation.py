@@ -57,3 +57,43 @@ def test_video_frame_from_topdown_channels():
     assert frame.shape == (20, 20, 3) and frame.dtype == np.uint8
     assert frame[0, 10, 0] > 0 and frame[0, 0, 0] == 0
     assert tuple(frame[10, 10]) == (40, 230, 40)  # the ego marker
+
+
+def test_evaluate_policy_asks_the_agent_for_the_deterministic_or_the_exploring_policy():
+    """``explore`` reaches every ``agent.act`` call (False by default: the reported evaluation)."""
+    import numpy as np
+
+    from dreamer_sac.training.evaluation import evaluate_policy
+
+    class Env:
+        action_space = type("Space", (), {"shape": (2,)})()
+
+        obs = {"image": np.zeros((1, 4, 4), np.uint8), "vector": np.zeros(3, np.float32)}
+
+        def reset(self, options=None):
+            self.t = 0
+            return self.obs, {}
+
+        def step(self, action):
+            self.t += 1
+            info = {"r_eff": 1.0, "r_lane": 0.0, "r_term": 0.0, "distance": float(self.t), "truncated": self.t == 3}
+            return self.obs, 1.0, False, self.t == 3, info
+
+    class Agent:
+        def __init__(self):
+            self.calls = []
+
+        def initial_state(self, n):
+            return None
+
+        def act(self, obs, prev, first, state, explore):
+            self.calls.append(explore)
+            return np.zeros((1, 2), np.float32), state
+
+    for explore in (False, True):
+        agent = Agent()
+        eps = evaluate_policy(agent, Env(), 2, 2, explore=explore)
+        assert len(eps) == 2 and agent.calls == [explore] * 6  # 2 episodes x 3 steps
+    agent = Agent()
+    evaluate_policy(agent, Env(), 1, 1)
+    assert agent.calls == [False] * 3

@@ -148,10 +148,11 @@ def write_video(frames: List[np.ndarray], path: Path, fps: int = 10, scale: int 
 
 def evaluate_policy(agent, env, episodes: int, num_scenarios: int, scenario_offset: int = 0,
                     video_path: Optional[Path] = None,
-                    reward_parts: Sequence = DEFAULT_REWARD_NAMES) -> List[Dict[str, float]]:
-    """Run ``episodes`` episodes with the deterministic policy; episode i uses scenario
-    ``(offset + i) mod num_scenarios`` of the env's set, so results are reproducible. Each
-    episode sums every reward part the environment declares (``reward_parts``)."""
+                    reward_parts: Sequence = DEFAULT_REWARD_NAMES, explore: bool = False) -> List[Dict[str, float]]:
+    """Run ``episodes`` episodes with the deterministic policy (``explore=True``: the exploring,
+    sampled one, for analysis); episode i uses scenario ``(offset + i) mod num_scenarios`` of the
+    env's set, so results are reproducible. Each episode sums every reward part the environment
+    declares (``reward_parts``)."""
     results = []
     action_dim = env.action_space.shape[0]
     for i in range(episodes):
@@ -160,7 +161,7 @@ def evaluate_policy(agent, env, episodes: int, num_scenarios: int, scenario_offs
         stats = EpisodeStats(reward_names(reward_parts))
         frames = [topdown_to_rgb(obs["image"])] if (video_path is not None and i == 0) else None
         while True:
-            action, state = agent.act({k: v[None] for k, v in obs.items()}, prev, np.array([first]), state, explore=False)
+            action, state = agent.act({k: v[None] for k, v in obs.items()}, prev, np.array([first]), state, explore=explore)
             obs, reward, terminated, truncated, info = env.step(action[0])
             stats.add(reward, info)
             if frames is not None:
@@ -289,8 +290,9 @@ def make_eval_task(env: EnvConfig, scenarios: str = "test", seeds: Optional[str]
 
 
 def evaluate(agent, task: EvalTask, episodes: Optional[int] = None, video_path: Optional[Path] = None,
-             timeout: float = 120.0, worker_name: str = "eval") -> Dict[str, Any]:
-    """Evaluate ``agent`` (deterministic policy) on ``task`` in a simulator worker process.
+             timeout: float = 120.0, worker_name: str = "eval", explore: bool = False) -> Dict[str, Any]:
+    """Evaluate ``agent`` (deterministic policy; ``explore=True``: its exploring policy) on ``task``
+    in a simulator worker process.
     ``episodes`` defaults to one per scenario. Returns {"task", "summary", "episodes", "seconds"}."""
     from dreamer_sac.envs.workers import EnvFactory, EnvWorker
 
@@ -301,7 +303,7 @@ def evaluate(agent, task: EvalTask, episodes: Optional[int] = None, video_path: 
     worker = EnvWorker(EnvFactory(task.env, task.scenarios), timeout=timeout, name=worker_name)
     try:
         eps = evaluate_policy(agent, worker, n, task.scenarios.num_scenarios, video_path=video_path,
-                              reward_parts=task.env.reward_parts)
+                              reward_parts=task.env.reward_parts, explore=explore)
     finally:
         worker.close()
     return {"task": task.describe(), "summary": summarize_episodes(eps), "episodes": eps,

@@ -59,6 +59,7 @@ def probe(ckpt, episodes, offset, scenarios, also=None):
     import torch
 
     import dreamer_sac
+    from dreamer_sac.training.evaluation import end_state
 
     torch.set_num_threads(1)
     run = dreamer_sac.load(ckpt, device="cpu")
@@ -103,9 +104,7 @@ def probe(ckpt, episodes, offset, scenarios, also=None):
                 rec["pred_cont"].append(float(heads["cont"])); rec["speed"].append(float(info.get("speed_kmh", 0.0)))
                 if terminated or truncated:
                     break
-            end = ("crash_vehicle" if info.get("crash_vehicle") else "crash_object" if info.get("crash_object")
-                   else "crash" if info.get("crash") else "out_of_road" if info.get("out_of_road")
-                   else "arrival" if info.get("arrive_dest") else "time_out")
+            end = end_state({**info, "truncated": truncated})
             rec["G"] = discounted(rec["r"], gamma).tolist()
             eps.append({"scenario": offset + i, "map_seed": info.get("map_seed"), "end": end, "terminated": bool(terminated),
                         "length": len(rec["r"]), "return": float(sum(rec["r"])), **rec})

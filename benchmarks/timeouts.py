@@ -34,7 +34,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-SECONDS_PER_DECISION = 0.4
+from dreamer_sac.training.evaluation import SECONDS_PER_DECISION, end_state  # noqa: E402
+
 NEAR_END_M = 8.0  # "at the end": within this many metres of the end of the final lane
 STOPPED_KMH = 1.5
 PROBE_ACTIONS = {"brake": [0.0, -1.0], "coast": [0.0, 0.0], "throttle_0.3": [0.0, 0.3], "throttle_1": [0.0, 1.0]}
@@ -153,8 +154,7 @@ def drive(run, env, scenario, force_at_stop=False):
         act_hist.append(np.asarray(a, np.float32))
         if term or trunc:
             break
-    out.update(end="arrival" if info["arrive_dest"] else "crash" if info["crash"] else
-               "out_of_road" if info["out_of_road"] else "time_out" if trunc else "other",
+    out.update(end=end_state({**info, "truncated": trunc}),
                length=len(steps) - 1, route_completion=round(info["route_completion"], 4),
                distance_m=round(info["distance"], 1), last_speed_kmh=round(info["speed_kmh"], 2))
     if forced is not None:

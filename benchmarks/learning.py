@@ -77,7 +77,6 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import screen  # noqa: E402  (benchmarks/screen.py: minutes_to, diff_ci, issue_summary, plot)
-from dreamer_sac.experiments.stats import bootstrap_ci  # noqa: E402
 from dreamer_sac.utils.atomic import atomic_write_json, atomic_write_text, json_safe  # noqa: E402
 from dreamer_sac.utils.rundir import RunDir  # noqa: E402
 
@@ -524,23 +523,9 @@ def collect_run(run: Run) -> dict:
             "training": rec}
 
 
-def _values(seeds: dict, key: str, only=None) -> Tuple[List[str], np.ndarray]:
-    names = [s for s, e in seeds.items() if e["final"] is not None and e["final"].get(key) is not None
-             and (only is None or s in only)]
-    return names, np.array([seeds[s]["final"][key] for s in names], dtype=float)
-
-
 def means(algos: dict) -> dict:
     """Per algorithm and metric: the mean over seeds of the last checkpoint's value, a 95% bootstrap interval."""
-    out = {}
-    for algo, data in algos.items():
-        out[algo] = {}
-        for key in MEAN_KEYS:
-            names, vals = _values(data["seeds"], key)
-            if len(vals):
-                mean, low, high = bootstrap_ci(vals)
-                out[algo][key] = {"mean": mean, "low": low, "high": high, "n": len(vals), "seeds": names}
-    return out
+    return {algo: screen.final_means(data["seeds"], MEAN_KEYS) for algo, data in algos.items()}
 
 
 def differences(algos: dict) -> dict:
@@ -552,11 +537,11 @@ def differences(algos: dict) -> dict:
         ref_seeds, other_seeds = algos[names[0]]["seeds"], algos[other]["seeds"]
         d = {}
         for key in MEAN_KEYS:
-            common = set(_values(ref_seeds, key)[0]) & set(_values(other_seeds, key)[0])
+            common = set(screen.final_values(ref_seeds, key)[0]) & set(screen.final_values(other_seeds, key)[0])
             if not common:
                 continue
-            seeds_r, b = _values(ref_seeds, key, common)
-            seeds_o, a = _values(other_seeds, key, common)
+            _, b = screen.final_values(ref_seeds, key, common)
+            _, a = screen.final_values(other_seeds, key, common)
             mean, low, high = screen.diff_ci(a, b)
             d[key] = {"mean": mean, "low": low, "high": high, "n": len(common), "seeds": sorted(common, key=int)}
         if d:

@@ -72,9 +72,28 @@ def diff_ci(a: np.ndarray, b: np.ndarray, n: int = 4000, seed: int = 0):
     return float(b.mean() - a.mean()), float(low), float(high)
 
 
+def final_values(seeds: dict, key: str, only=None):
+    """The seeds (names, in order) whose final evaluation has ``key``, and those values; ``only``
+    restricts to a set of seed names."""
+    names = [s for s, e in seeds.items() if e["final"] is not None and e["final"].get(key) is not None
+             and (only is None or s in only)]
+    return names, np.array([seeds[s]["final"][key] for s in names], dtype=float)
+
+
+def final_means(seeds: dict, keys=KEYS) -> dict:
+    """Per metric: the mean over seeds of the final evaluation, a 95% percentile-bootstrap interval,
+    the number of seeds and their names."""
+    out = {}
+    for key in keys:
+        names, vals = final_values(seeds, key)
+        if len(vals):
+            mean, low, high = bootstrap_ci(vals)
+            out[key] = {"mean": mean, "low": low, "high": high, "n": len(vals), "seeds": names}
+    return out
+
+
 def summarise(arms: Dict[str, List[Path]]) -> dict:
     result = {"arms": {}, "differences": {}}
-    finals: Dict[str, Dict[str, np.ndarray]] = {}
     for name, runs in arms.items():
         seeds = {}
         for run in runs:
@@ -89,21 +108,16 @@ def summarise(arms: Dict[str, List[Path]]) -> dict:
                 "final": None if final is None else {k: final.get(k) for k in ("step", "minutes", "episodes", *KEYS)},
                 "minutes_to_200": minutes_to(evals, THRESHOLD),
             }
-        arm = {"seeds": seeds, "final_mean": {}}
-        for key in KEYS:
-            vals = np.array([s["final"][key] for s in seeds.values() if s["final"] is not None], dtype=float)
-            if len(vals):
-                mean, low, high = bootstrap_ci(vals)
-                arm["final_mean"][key] = {"mean": mean, "low": low, "high": high, "n": int(len(vals))}
-                finals.setdefault(name, {})[key] = vals
-        result["arms"][name] = arm
+        result["arms"][name] = {"seeds": seeds, "final_mean": final_means(seeds)}
     names = list(arms)
-    ref = names[0]
+    ref = result["arms"][names[0]]
     for other in names[1:]:
-        if ref in finals and other in finals:
-            result["differences"][f"{other} - {ref}"] = {
-                key: dict(zip(("mean", "low", "high"), diff_ci(finals[ref][key], finals[other][key])))
-                for key in KEYS if key in finals[ref] and key in finals[other]}
+        arm = result["arms"][other]
+        diffs = {key: dict(zip(("mean", "low", "high"), diff_ci(final_values(ref["seeds"], key)[1],
+                                                                final_values(arm["seeds"], key)[1])))
+                 for key in KEYS if key in ref["final_mean"] and key in arm["final_mean"]}
+        if diffs:
+            result["differences"][f"{other} - {names[0]}"] = diffs
     return result
 
 

@@ -103,6 +103,17 @@ def test_make_agent_resolves_precision(caps):
     assert agent.precision == agent.world_model.precision == "fp32"
 
 
+@pytest.mark.parametrize("algo", ["sac", "ppo"])
+def test_model_free_agents_report_the_float32_they_compute_in(caps, algo):
+    # no part of SAC or PPO runs under autocast, so neither auto nor an explicit bf16 may be reported
+    # (and saved in run_info.json) as bf16
+    caps(amx=True)
+    for requested in ("auto", "bf16"):
+        agent = make_agent(resolve(algo, "debug", [f"train.precision={requested}"]), CPU)
+        assert agent.precision == "fp32" and not agent.has_mixed_precision
+    assert make_agent(resolve("dreamer-sac", "debug"), CPU).has_mixed_precision
+
+
 # ------------------------------------------------------------------ numerics
 def build(algo="dreamer-sac", precision="bf16", seed=0):
     cfg = resolve(algo, "debug", [f"train.precision={precision}"])

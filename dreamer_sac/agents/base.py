@@ -56,11 +56,20 @@ class Agent(nn.Module):
         under bf16 autocast). Parameters stay float32, so checkpoints load in either precision."""
         if precision not in RESOLVED:
             raise ValueError(f"precision must be one of {list(RESOLVED)} (resolve 'auto' first), got {precision!r}")
+        holders = [m for m in self.modules() if m is not self and isinstance(getattr(type(m), "precision", None), str)]
+        if not holders:
+            # no submodule computes in bf16 (model-free SAC, PPO): the agent runs in float32 whatever was
+            # asked, and says so (run_info.json records this, not the request)
+            precision = "fp32"
         self.precision = precision
-        for module in self.modules():
-            if module is not self and isinstance(getattr(type(module), "precision", None), str):
-                module.precision = precision
+        for module in holders:
+            module.precision = precision
         return self
+
+    @property
+    def has_mixed_precision(self) -> bool:
+        """Whether any part of this agent can compute under bf16 autocast (the world-model agents)."""
+        return any(m is not self and isinstance(getattr(type(m), "precision", None), str) for m in self.modules())
 
     def initial_state(self, n: int) -> Any:
         return None

@@ -52,7 +52,8 @@ def main(args) -> int:
     print(f"[dreamer-sac] resolved config saved to {RunDir(run_dir).config}:", flush=True)
     print(json.dumps(cfg.to_dict(), indent=None)[:4000], flush=True)
     agent = make_agent(cfg, device)
-    print(f"[dreamer-sac] precision: {agent.precision} (train.precision={cfg.train.precision} on {device}; "
+    why = "" if agent.has_mixed_precision else f"; {cfg.algo} has no bf16 path and computes in float32"
+    print(f"[dreamer-sac] precision: {agent.precision} (train.precision={cfg.train.precision} on {device}{why}; "
           f"saved in {RunDir(run_dir).run_info} and {RunDir.SUMMARY})", flush=True)
     atomic_write_json(RunDir(run_dir).run_info, {"precision": agent.precision, "precision_requested": cfg.train.precision,
                                                 "device": str(device), "torch": torch.__version__,

@@ -56,7 +56,7 @@ class Agent(nn.Module):
         under bf16 autocast). Parameters stay float32, so checkpoints load in either precision."""
         if precision not in RESOLVED:
             raise ValueError(f"precision must be one of {list(RESOLVED)} (resolve 'auto' first), got {precision!r}")
-        holders = [m for m in self.modules() if m is not self and isinstance(getattr(type(m), "precision", None), str)]
+        holders = self._precision_holders()
         if not holders:
             # no submodule computes in bf16 (model-free SAC, PPO): the agent runs in float32 whatever was
             # asked, and says so (run_info.json records this, not the request)
@@ -66,10 +66,15 @@ class Agent(nn.Module):
             module.precision = precision
         return self
 
+    def _precision_holders(self) -> list:
+        """The submodules that declare a compute precision (the world model: its networks run under
+        bf16 autocast when it is "bf16")."""
+        return [m for m in self.modules() if m is not self and isinstance(getattr(type(m), "precision", None), str)]
+
     @property
     def has_mixed_precision(self) -> bool:
         """Whether any part of this agent can compute under bf16 autocast (the world-model agents)."""
-        return any(m is not self and isinstance(getattr(type(m), "precision", None), str) for m in self.modules())
+        return bool(self._precision_holders())
 
     def initial_state(self, n: int) -> Any:
         return None

@@ -26,6 +26,17 @@ def test_reward_functions_hand_computed(forward):
     assert terminal_reward(False, False, True, 10, 40, 40) == -40
     assert terminal_reward(False, True, True, 10, 40, 40) == -40  # counted once
     assert terminal_reward(False, False, False, 10, 40, 40) == 0
+    # |y| / w capped at 1: 7 m (two lane widths) and 30 m both give -1.0 * 1 = -1.0, never less
+    assert lane_reward(7.0, 3.5, 1.0) == pytest.approx(-1.0)
+    assert lane_reward(-30.0, 3.5, 2.0) == pytest.approx(-2.0)
+
+
+def test_checkpoint_update_range_covers_one_decision_at_top_speed():
+    from dreamer_sac.envs.driving import checkpoint_update_range
+
+    # 5 m (MetaDrive) + 80 / 3.6 m/s * 20 frames * 0.02 s = 5 + 8.888... m
+    assert checkpoint_update_range(80.0, 20) == pytest.approx(5.0 + 80.0 / 3.6 * 0.4)
+    assert checkpoint_update_range(80.0, 5) == pytest.approx(5.0 + 80.0 / 3.6 * 0.1)
 
 
 # ----------------------------------------------------------------------------- spaces
@@ -116,6 +127,40 @@ def test_collision_terminates_with_minus_40(driving_env):
     assert terminated and info["crash"]
     assert info["r_term"] == -40.0
     assert reward == pytest.approx(info["r_eff"] + info["r_lane"] - 40.0)
+
+
+def test_navigation_follows_a_fast_car_onto_the_next_road(driving_env):
+    """MetaDrive localises once per decision and moves its reference road on only if the car is then
+    within CKPT_UPDATE_RANGE (stock: 5 m) of the next road's start. At 72 km/h one decision of 20
+    frames covers ~8 m, so with the stock range the car enters the next road beyond the window and
+    the reference road stays behind (seen on test scenario 17: r_lane = -7871 over one episode, route
+    completion frozen). Our navigation's window covers one decision at top speed."""
+    from dreamer_sac.envs.driving import checkpoint_update_range
+
+    env = driving_env()
+    env.reset(options={"scenario": 0})
+    vehicle = env.vehicle
+    nav = vehicle.navigation
+    assert nav.CKPT_UPDATE_RANGE == pytest.approx(checkpoint_update_range(80.0, 20))
+    first = nav.current_ref_lanes[0]
+    start_road = nav.current_road
+    s0 = first.length - 1.0  # 1 m before the end of the first road, at 20 m/s along the lane
+    vehicle.set_position(first.position(s0, 0.0))
+    vehicle.set_heading_theta(first.heading_theta_at(s0))
+    vehicle.set_velocity(first.heading_at(s0), 20.0)
+    entered_beyond_stock_window = False
+    for _ in range(3):
+        obs, reward, terminated, truncated, info = env.step(np.array([0.0, 0.5]))
+        assert not terminated
+        on_next_road = vehicle.lane.index[:2] != (start_road.start_node, start_road.end_node)
+        long_on_lane, lateral = vehicle.lane.local_coordinates(vehicle.position)
+        if on_next_road and long_on_lane > 5.0:
+            entered_beyond_stock_window = True
+        # the car on the route is always on a reference lane, and Eq. 4 is measured on it
+        assert vehicle.lane in nav.current_ref_lanes
+        assert info["r_lane"] == pytest.approx(-abs(lateral) / vehicle.lane.width, abs=1e-9)
+    assert entered_beyond_stock_window, "the scripted drive should skip MetaDrive's stock 5 m window"
+    assert nav.current_road != start_road
 
 
 def test_horizon_truncates(driving_env):

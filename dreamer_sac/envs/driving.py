@@ -56,6 +56,30 @@ def _signed_angle(a: float, b: float) -> float:
     return d
 
 
+STOCK_CHECKPOINT_RANGE_M = 5.0  # MetaDrive's BaseNavigation.CKPT_UPDATE_RANGE
+
+
+def checkpoint_update_range(max_speed_km_h: float, decision_repeat: int) -> float:
+    """How far into the next road of the route (m) the navigation may first see the car and still
+    advance to it: MetaDrive's 5 m plus the distance one decision covers at top speed.
+
+    MetaDrive 0.4.3 localises the car once per decision (``BaseVehicle.after_step``) and moves its
+    reference road on only if the car is then within ``CKPT_UPDATE_RANGE`` = 5 m of the next road's
+    start. One decision of 20 frames at 80 km/h covers 8.9 m, so above 45 km/h the car can skip the
+    window; the reference road then stays behind for the rest of the episode (route completion
+    stalls, progress and the lateral offset are measured on a lane the car has left). Measured: test
+    scenario 17, a time-out after r_lane = -7871 (docs/environment.md, "Navigation at speed").
+    """
+    return STOCK_CHECKPOINT_RANGE_M + max_speed_km_h / 3.6 * decision_repeat * SECONDS_PER_PHYSICS_STEP
+
+
+def _navigation_class(update_range_m: float):
+    """MetaDrive's route navigation with the checkpoint window widened to ``update_range_m``."""
+    from metadrive.component.navigation_module.node_network_navigation import NodeNetworkNavigation
+
+    return type("RouteNavigation", (NodeNetworkNavigation,), {"CKPT_UPDATE_RANGE": float(update_range_m)})
+
+
 def _build_metadrive_class():
     """Defined lazily so importing this module does not import MetaDrive (and Panda3D)."""
     from metadrive.envs.metadrive_env import MetaDriveEnv
@@ -137,18 +161,21 @@ def _build_metadrive_class():
             cfg = self.dsac_cfg
             vehicle = self.agents[vehicle_id]
             nav = vehicle.navigation
+            # progress along the route (MetaDrive's choice of lane); the lateral offset y_t of Eq. 4
+            # from the centre of the lane the car is in (the same lane whenever it is on the route)
             if vehicle.lane in nav.current_ref_lanes:
                 lane, forward = vehicle.lane, True
             else:
                 lane = nav.current_ref_lanes[0]
                 forward = not nav.current_road.is_negative_road()
             long_last, _ = lane.local_coordinates(vehicle.last_position)
-            long_now, lateral_now = lane.local_coordinates(vehicle.position)
+            long_now, _ = lane.local_coordinates(vehicle.position)
+            _, lateral_now = vehicle.lane.local_coordinates(vehicle.position)
             flags = self.termination_flags(vehicle)
             parts = RewardParts(
                 r_eff=efficiency_reward(long_now - long_last, vehicle.speed_km_h, vehicle.max_speed_km_h, forward,
                                         cfg.beta_d, cfg.beta_s),
-                r_lane=lane_reward(lateral_now, lane.width, cfg.beta_c),
+                r_lane=lane_reward(lateral_now, vehicle.lane.width, cfg.beta_c),
                 r_term=terminal_reward(flags["arrive_dest"], flags["crash"], flags["out_of_road"],
                                        cfg.success_reward, cfg.crash_penalty, cfg.out_of_road_penalty),
             )
@@ -208,6 +235,10 @@ class MetaDriveCCEnv(gym.Env):
         vehicle_config = dict(lidar=dict(num_lasers=cfg.lidar_rays, distance=cfg.lidar_range, num_others=0))
         if isinstance(extra.get("vehicle_config"), dict):  # merged, so the LiDAR stays the task's
             vehicle_config = {**extra.pop("vehicle_config"), **vehicle_config}
+        if "navigation_module" not in vehicle_config:
+            update_range = checkpoint_update_range(float(vehicle_config.get("max_speed_km_h", 80.0)),
+                                                   cfg.decision_repeat)
+            vehicle_config["navigation_module"] = _navigation_class(update_range)
         md_config = dict(
             map=scenario_set.road(cfg),
             traffic_density=cfg.traffic_density,

@@ -52,8 +52,13 @@ def efficiency_reward(delta_long: float, speed: float, v_max: float, forward: bo
 
 
 def lane_reward(lateral: float, lane_width: float, beta_c: float) -> float:
-    """R_lane = -beta_c |y_t| / w_lane   (paper Eq. 4)."""
-    return -beta_c * abs(lateral) / lane_width
+    """R_lane = -beta_c |y_t| / w_lane   (paper Eq. 4), with |y_t| / w_lane capped at 1.
+
+    On the road the car's offset from the centre of its own lane is at most about half a lane
+    width, so the cap never binds there; it bounds the penalty (at -beta_c per step, as MetaDrive's
+    own lateral factor is clipped to [0, 1]) if the simulator ever reports a lane the car is not in.
+    """
+    return -beta_c * min(abs(lateral) / lane_width, 1.0)
 
 
 def terminal_reward(arrived: bool, crashed: bool, out_of_road: bool,

@@ -239,3 +239,15 @@ def test_online_encoder_target_is_the_opt_out():
     assert agent.target_encoder is None
     assert not any(k.startswith("target_encoder") for k in agent.state_dict())
     agent.update(filled_replay(episodes=6, length=3, terminate=False))
+
+
+def test_parameter_counts_leave_out_frozen_targets():
+    """`train` prints these as the trainable parameters: the Polyak target encoder and the target
+    critics are copies that no optimiser updates."""
+    agent = make_agent()
+    counts = agent.parameter_counts()
+    assert "target_encoder" not in counts
+    trainable = sum(p.numel() for p in agent.parameters() if p.requires_grad)
+    assert sum(counts.values()) == trainable
+    frozen = sum(p.numel() for p in agent.parameters() if not p.requires_grad)
+    assert frozen >= sum(p.numel() for p in agent.target_encoder.parameters()) > 0

@@ -105,7 +105,11 @@ class Agent(nn.Module):
         return None
 
     def parameter_counts(self) -> Dict[str, int]:
-        return {name: sum(p.numel() for p in child.parameters()) for name, child in self.named_children()}
+        """Trainable parameters per child module; frozen copies (target networks, a Polyak target
+        encoder) are not counted, and a child with none is left out."""
+        counts = {name: sum(p.numel() for p in child.parameters() if p.requires_grad)
+                  for name, child in self.named_children()}
+        return {name: n for name, n in counts.items() if n}
 
 
 def resolve_device(name: str) -> torch.device:

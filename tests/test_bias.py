@@ -123,3 +123,29 @@ def test_bias_experiment_loads_a_run_and_writes_json_and_figures(tmp_path, cfg):
     assert (out / "figures" / "bias_hist.png").stat().st_size > 0
     with pytest.raises(bias.ConfigError, match="takes"):
         bias.main(argparse.Namespace(out=str(out), run=str(run), set=["horizn=3"]))
+
+
+def test_next_state_heads_score_depth_k_at_the_predicted_state_k_plus_1(cfg, monkeypatch):
+    """With world_model.head_input='next_state' the reward of row s+k is read at the predicted
+    state of row s+k+1: the rollout goes one step further and the windows are one row longer."""
+    import dataclasses
+
+    torch.manual_seed(0)
+    wm = WorldModel(dataclasses.replace(cfg.world_model, head_input="next_state"), cfg.env.image_shape,
+                    cfg.env.vector_dim, cfg.env.action_dim)
+    seen = []
+    original = wm.reward
+
+    def spy(feature, action, next_feature=None):
+        seen.append((feature.clone(), next_feature.clone()))
+        return original(feature, action, next_feature)
+
+    monkeypatch.setattr(wm, "reward", spy)
+    H = 3
+    out = analyze_model_bias(wm, make_replay(cfg, [12, 9, 15]), num_trajectories=8, horizon=H, context=2, batch_size=8)
+    assert out["depth"] == [0, 1, 2, 3] and len(out["reward_pred"]) == H + 1
+    feature, nxt = seen[0]
+    assert feature.shape[1] == nxt.shape[1] == H + 1
+    torch.testing.assert_close(nxt[:, :-1], feature[:, 1:])  # next_feature = the state one row later
+    # windows of context + H + 1 = 6 rows inside one episode: 12-5 + 9-5 + 15-5 = 21 (>= 8 requested)
+    assert out["num_trajectories"] == 8

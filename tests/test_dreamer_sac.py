@@ -26,10 +26,10 @@ B, T = 3, 6
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def tiny_agent(horizon=3, use_real=True, td_target="nstep", seed=0) -> DreamerSACAgent:
+def tiny_agent(horizon=3, use_real=True, td_target="nstep", seed=0, **wm_fields) -> DreamerSACAgent:
     torch.manual_seed(seed)
     wm = WorldModelConfig(cnn_depth=2, mlp_units=16, mlp_layers=1, deter=16, stoch=4, classes=4, hidden=16,
-                          reward_bins=31, decoder_proj="bottleneck")
+                          reward_bins=31, decoder_proj="bottleneck", **wm_fields)
     return DreamerSACAgent(wm, SACConfig(units=16, layers=1), DreamerSACConfig(horizon, use_real, td_target),
                            IMAGE, 125, 2, batch_size=B, seq_len=T, device="cpu")
 
@@ -227,3 +227,27 @@ def test_configs_saved_before_issue_12_load_with_the_old_behaviour():
     assert cfg.world_model.twohot_decode == "symexp_mean"
     assert cfg.dreamer_sac.mask_terminal_starts is False and cfg.sac_baseline.target_encoder is False
     assert config_from_dict(new).to_dict() == new  # a current config is rebuilt exactly
+
+
+def test_next_state_heads_score_each_imagined_transition_at_the_state_it_leads_to():
+    """world_model.head_input='next_state': r_k, c_k of the rollout come from the heads at s_{k+1}
+    (not at s_k), and a whole Dreamer-SAC iteration runs on them."""
+    agent = tiny_agent(horizon=3, head_input="next_state")
+    wm = agent.world_model
+    with torch.no_grad():
+        for head in (wm.r_eff_head, wm.r_lane_head, wm.r_term_head):
+            head.out.weight.normal_(0.0, 0.3)
+    batch = random_sequence_batch(1, 4, IMAGE, 125, 2, seed=4)
+    post, _ = wm.observe(batch.image, batch.vector, batch.action, batch.is_first)
+    start = post.flatten().detach()
+    torch.manual_seed(0)
+    roll = agent.imagine(agent.imagination_policy, start, 3)
+    with torch.no_grad():
+        at_next = wm.heads(None, None, roll.feat[1:])
+        at_start = wm.heads(None, None, roll.feat[:-1])
+    torch.testing.assert_close(roll.reward, at_next["reward"])
+    torch.testing.assert_close(roll.cont, at_next["cont"])
+    assert not torch.allclose(roll.reward, at_start["reward"])
+    metrics = agent.update(filled_replay())
+    assert all(np.isfinite(v) for v in metrics.values())
+    assert metrics["sac/imagined_rows"] == B * T * 3

@@ -3,6 +3,7 @@ gradient isolation from the world model, return normalisation, slow critic and a
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -311,3 +312,16 @@ def test_act_shapes_range_and_deterministic_evaluation():
     for _ in range(3):
         a, s1 = agent.act(obs, prev, first, s1, explore=True)
         assert a.shape == (n, ACT) and np.all(np.abs(a) <= 1.0)
+
+
+def test_update_runs_with_next_state_heads(replay):
+    """world_model.head_input='next_state' is a world-model switch: the DreamerV3 baseline's
+    imagination reads its rewards and continues at s_{k+1} through the shared rollout."""
+    torch.manual_seed(0)
+    cfg = DreamerV3Config(units=32, layers=1, horizon=4, critic_bins=31)
+    wm = dataclasses.replace(wm_cfg(), head_input="next_state")
+    agent = DreamerV3Agent(wm, cfg, image_shape=IMG, vector_dim=VEC, action_dim=ACT, batch_size=B, seq_len=T,
+                           device="cpu")
+    assert agent.world_model.cont_head.in_dim == agent.world_model.feature_dim
+    m = agent.update(replay)
+    assert all(math.isfinite(v) for v in m.values()), m

@@ -554,3 +554,60 @@ def test_terminal_weight_weights_terminal_rows_in_reward_and_cont_losses():
     assert not torch.allclose(l5["cont"], l1["cont"]) and not torch.allclose(l5["r_term"], l1["r_term"])
     assert torch.allclose(l5["image"], l1["image"])  # only the reward/continue heads are weighted
     assert m5["cont_acc"] == pytest.approx(m1["cont_acc"]) and m5["reward_mae"] == pytest.approx(m1["reward_mae"])
+
+
+def test_next_state_heads_read_the_successor_state_in_the_loss():
+    """world_model.head_input='next_state': row t's reward and continue targets (r_t, c_t of the
+    transition o_t, a_t -> o_{t+1}) are predicted from feature(s_{t+1}), the posterior of row t+1;
+    the segment's last row trains no head. Hand-computed from the heads on the shifted features."""
+    import torch.nn.functional as F
+
+    bt = batch(seed=2)
+    term = torch.zeros(B, T)
+    term[0, 1] = term[1, 4] = 1.0
+    bt = bt.replace(terminated=term * (1.0 - bt.is_last))
+    wm = small_model(seed=1, head_input="next_state")
+    randomize_zero_heads(wm)
+    # the heads read the feature only
+    assert wm.cont_head.in_dim == wm.r_term_head.in_dim == wm.feature_dim
+    assert small_model(seed=1).cont_head.in_dim == wm.feature_dim + ACT  # the paper's (s_t, a_t)
+    losses, _, metrics = seeded_loss(wm, bt)
+    with torch.no_grad():
+        torch.manual_seed(0)
+        post, _ = wm.observe(bt.image, bt.vector, bt.action, bt.is_first)
+        nxt = wm.feature(post)[:, 1:]  # s_{t+1} for rows t = 0..T-2
+        valid = bt.valid[:, :-1]
+        bce = F.binary_cross_entropy_with_logits(wm.cont_head(nxt).squeeze(-1), bt.cont[:, :-1], reduction="none")
+        r_eff = wm.r_eff_head(nxt).squeeze(-1)
+        expected = wm.heads(None, None, nxt)
+    assert torch.allclose(losses["cont"], (bce * valid).sum() / valid.sum(), rtol=1e-5)
+    ref_eff = ((r_eff - bt.r_eff[:, :-1]).pow(2) * valid).sum() / valid.sum()
+    assert torch.allclose(losses["r_eff"], ref_eff, rtol=1e-5)
+    # the metrics compare the same rows
+    ref_mae = ((expected["reward"] - bt.reward[:, :-1]).abs() * valid).sum() / valid.sum()
+    assert metrics["reward_mae"] == pytest.approx(ref_mae.item(), rel=1e-4)
+    # the targets of the last row do not enter (it has no successor in the segment)
+    last = torch.zeros(B, T)
+    last[:, -1] = 1.0
+    bt2 = bt.replace(r_eff=bt.r_eff + 50.0 * last, terminated=torch.where(last.bool(), 1.0 - bt.is_last, bt.terminated))
+    l2, _, _ = seeded_loss(wm, bt2)
+    for k in ("r_eff", "cont"):
+        assert torch.allclose(l2[k], losses[k]), k
+
+
+def test_next_state_heads_need_the_next_feature_and_ignore_the_action():
+    wm = small_model(seed=3, head_input="next_state")
+    randomize_zero_heads(wm)
+    f0, f1 = torch.randn(4, wm.feature_dim), torch.randn(4, wm.feature_dim)
+    with pytest.raises(ValueError, match="head_input='next_state'"):
+        wm.heads(f0, torch.zeros(4, ACT))
+    a, b = wm.heads(f0, torch.ones(4, ACT), f1), wm.heads(f0, -torch.ones(4, ACT), f1)
+    assert torch.allclose(a["reward"], b["reward"]) and torch.allclose(a["cont"], b["cont"])
+    assert torch.allclose(a["reward"], wm.heads(None, None, f1)["reward"])
+    assert torch.allclose(wm.reward(f0, torch.ones(4, ACT), f1), a["reward"])
+    assert torch.allclose(wm.cont(f0, torch.ones(4, ACT), f1), a["cont"])
+    assert not torch.allclose(wm.heads(f1, torch.ones(4, ACT), f0)["reward"], a["reward"])
+    # the paper's alignment reads (s_t, a_t) and ignores next_feature
+    paper = small_model(seed=3)
+    assert paper.cfg.head_input == "state_action"
+    assert torch.allclose(paper.heads(f0, torch.ones(4, ACT), f1)["cont"], paper.heads(f0, torch.ones(4, ACT))["cont"])

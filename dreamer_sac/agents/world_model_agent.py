@@ -8,8 +8,10 @@ imagination). Indexing of one rollout (as in :mod:`dreamer_sac.agents.targets`):
     k        0      1      ...   H-1      H
     state    s_0    s_1    ...   s_{H-1}  s_H        s_0 = the start states (detached posteriors)
     action   a_0    a_1    ...   a_{H-1}             (a_k, u_k) = policy(feature(s_k))
-    reward   r_0    r_1    ...   r_{H-1}             r_k = heads(s_k, a_k)["reward"]   (paper Eq. 6)
-    cont     c_0    c_1    ...   c_{H-1}             c_k = heads(s_k, a_k)["cont"]
+    reward   r_0    r_1    ...   r_{H-1}             r_k = heads(s_k, a_k, s_{k+1})["reward"]   (paper Eq. 6)
+    cont     c_0    c_1    ...   c_{H-1}             c_k = heads(s_k, a_k, s_{k+1})["cont"]
+
+(the heads read (s_k, a_k), the paper's R(s_t, a_t), or s_{k+1} with world_model.head_input='next_state')
 """
 
 from __future__ import annotations
@@ -109,7 +111,7 @@ class WorldModelAgent(Agent):
         feat = torch.stack(feats)
         action = torch.stack(actions)
         raw = action if all(r is a for r, a in zip(raws, actions)) else torch.stack(raws)
-        heads = wm.heads(feat[:-1], action)  # reward (Eq. 6) and continue from one head input
+        heads = wm.heads(feat[:-1], action, feat[1:])  # reward (Eq. 6) and continue of each transition
         return Rollout(feat, raw, action, heads["reward"], heads["cont"])
 
     def world_model_step(self, replay) -> Tuple[SequenceBatch, RSSMState, Dict[str, float]]:

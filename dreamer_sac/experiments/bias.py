@@ -97,7 +97,10 @@ def analyze_model_bias(agent_or_world_model, replay, num_trajectories: int = pap
     if hasattr(wm, "eval"):
         wm.eval()
     device = getattr(wm, "device", torch.device("cpu"))
-    s, length = context - 1, context + horizon
+    # head_input='next_state': the reward of row s+k is read from the state of row s+k+1, so the
+    # rollout (and the window) reaches one row further
+    extra = int(getattr(getattr(wm, "cfg", None), "head_input", "state_action") == "next_state")
+    s, length = context - 1, context + horizon + extra
     cos_h: List[torch.Tensor] = []
     cos_f: List[torch.Tensor] = []
     r_real: List[torch.Tensor] = []
@@ -107,12 +110,14 @@ def analyze_model_bias(agent_or_world_model, replay, num_trajectories: int = pap
             post, _prior = wm.observe(batch.image, batch.vector, batch.action, batch.is_first, sample=sample)
             action = batch.action.to(device, torch.float32)
             # the state of row s+k from the state of row s+k-1 and a_{s+k-1}, open loop: (N, H+1)
-            pred = rollout(wm, post[:, s], action[:, s: s + horizon], sample=sample)
+            pred = rollout(wm, post[:, s], action[:, s: s + horizon + extra], sample=sample)
             real = post[:, s: s + horizon + 1]
-            feat_real, feat_pred = wm.feature(real), wm.feature(pred)
-            cos_h.append(_cosine(real.deter, pred.deter))
+            feat_pred_all = wm.feature(pred)  # (N, H+1+extra)
+            feat_real, feat_pred = wm.feature(real), feat_pred_all[:, :horizon + 1]
+            cos_h.append(_cosine(real.deter, pred.deter[:, :horizon + 1]))
             cos_f.append(_cosine(feat_real, feat_pred))
-            r_pred.append(wm.reward(feat_pred, action[:, s: s + horizon + 1]).double())
+            nxt = feat_pred_all[:, 1:] if extra else None
+            r_pred.append(wm.reward(feat_pred, action[:, s: s + horizon + 1], nxt).double())
             r_real.append(batch.reward[:, s: s + horizon + 1].to(device).double())
     finally:
         if was_training:

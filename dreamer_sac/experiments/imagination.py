@@ -58,7 +58,7 @@ class Imagination:
 
     image (N, H+1, C, h, w) uint8: decoded predicted observations (index 0 = the last context
     observation as the model sees it, k = after k imagined steps); vector (N, H+1, V);
-    reward, cont (N, H): heads at (s_k, actions[k]); ``parts`` maps every reward part the world
+    reward, cont (N, H): heads at (s_k, actions[k]) (at s_{k+1} with head_input='next_state'); ``parts`` maps every reward part the world
     model has a head for (r_eff, r_lane, r_term by default) to its prediction (N, H), also readable
     as an attribute (``imag.r_eff``);
     context_image (N, c, C, h, w) uint8: the context's reconstructions (posterior).
@@ -122,7 +122,7 @@ def imagine(agent_or_world_model, context: Mapping[str, Any], actions, sample: b
         acts = acts.to(dev)
         pred = rollout(wm, post[:, c - 1], acts, sample=sample)  # (N, H+1)
         feat = wm.feature(pred)
-        heads = wm.heads(feat[:, :-1], acts)
+        heads = wm.heads(feat[:, :-1], acts, feat[:, 1:])
         decoded = wm.decode(feat.flatten(0, 1))
         ctx_decoded = wm.decode(wm.feature(post).flatten(0, 1))
     finally:

@@ -85,8 +85,9 @@ class WorldModel(nn.Module):
         self.vector_decoder = VectorDecoder(Fd, self.vector_dim, U, L)
         # reward heads p(r | s_t, a_t) (Sec. 3.3) and continue head p(c | s_t, a_t); zero-init reward outputs
         # (built in declaration order: the paper's three give the parameter names and the
-        # initialisation order of before, r_eff_head, r_lane_head, r_term_head)
-        FA = Fd + self.action_dim
+        # initialisation order of before, r_eff_head, r_lane_head, r_term_head).
+        # cfg.head_input='next_state': they read feature(s_{t+1}) instead (DreamerV3's alignment)
+        FA = Fd + self.action_dim if cfg.head_input == "state_action" else Fd
         self.reward_parts: Tuple[RewardPart, ...] = tuple(reward_parts)
         if not self.reward_parts or len({p.name for p in self.reward_parts}) != len(self.reward_parts):
             raise ValueError(f"reward_parts must be distinct, at least one, got {[p.name for p in self.reward_parts]}")
@@ -157,6 +158,8 @@ class WorldModel(nn.Module):
     #   decoder      :  o_0 from s_0, ... on every row (incl. is_last)
     #   KL           :  every row
     #   reward/cont  :  heads(s_t, a_t) -> r_t, c_t on rows with valid == 1 only
+    #                   (head_input='next_state': heads(s_{t+1}) -> r_t, c_t, rows 0..T-2 with valid == 1;
+    #                    the segment's last row has no s_{t+1} in the segment and trains no head)
     #
     # Row 0 of every segment is treated as is_first (each sampled segment starts fresh).
     def observe(self, image: torch.Tensor, vector: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor,
@@ -194,7 +197,15 @@ class WorldModel(nn.Module):
     # ------------------------------------------------------------------------------------------
     # heads
     # ------------------------------------------------------------------------------------------
-    def _head_input(self, feature: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def _head_input(self, feature: Optional[torch.Tensor], action: Optional[torch.Tensor],
+                    next_feature: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """What the heads read for the transition (s_t, a_t) -> s_{t+1} (``cfg.head_input``):
+        concat(feature(s_t), a_t), or feature(s_{t+1})."""
+        if self.cfg.head_input == "next_state":
+            if next_feature is None:
+                raise ValueError("world_model.head_input='next_state': the reward and continue heads read the "
+                                 "feature of the state the transition leads to; pass next_feature")
+            return next_feature
         return torch.cat([feature, action.to(feature.dtype)], -1)
 
     def _reward_outputs(self, x: torch.Tensor) -> Dict[str, torch.Tensor]:
@@ -209,10 +220,13 @@ class WorldModel(nn.Module):
                 for p in self.reward_parts}
 
     @_mixed_precision
-    def heads(self, feature: torch.Tensor, action: torch.Tensor) -> Dict[str, torch.Tensor]:
+    def heads(self, feature: torch.Tensor, action: torch.Tensor,
+              next_feature: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
         """Expected value of every reward part (two-hot ones decoded), their sum 'reward', and the
-        continue probability 'cont'; each of shape feature.shape[:-1]."""
-        x = self._head_input(feature, action)
+        continue probability 'cont' of the transition (s_t, a_t) -> s_{t+1}; each of shape
+        feature.shape[:-1]. ``next_feature`` = feature(s_{t+1}), needed with head_input='next_state'
+        (and ignored otherwise)."""
+        x = self._head_input(feature, action, next_feature)
         out = self._expected_rewards(self._reward_outputs(x))
         rewards = dict(out)
         out["cont"] = torch.sigmoid(self.cont_head(x).squeeze(-1))
@@ -220,15 +234,17 @@ class WorldModel(nn.Module):
         return out
 
     @_mixed_precision
-    def reward(self, feature: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def reward(self, feature: torch.Tensor, action: torch.Tensor,
+               next_feature: Optional[torch.Tensor] = None) -> torch.Tensor:
         """Total predicted reward, the sum of the parts' expectations (paper Eq. 6:
-        E[R_eff] + E[R_lane] + E[R_term])."""
-        return sum_parts(self._expected_rewards(self._reward_outputs(self._head_input(feature, action))))
+        E[R_eff] + E[R_lane] + E[R_term]); ``next_feature`` as in :meth:`heads`."""
+        return sum_parts(self._expected_rewards(self._reward_outputs(self._head_input(feature, action, next_feature))))
 
     @_mixed_precision
-    def cont(self, feature: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Continue probability p(c = 1 | s_t, a_t)."""
-        return torch.sigmoid(self.cont_head(self._head_input(feature, action)).squeeze(-1))
+    def cont(self, feature: torch.Tensor, action: torch.Tensor,
+             next_feature: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Continue probability p(c = 1 | s_t, a_t); ``next_feature`` as in :meth:`heads`."""
+        return torch.sigmoid(self.cont_head(self._head_input(feature, action, next_feature)).squeeze(-1))
 
     @_mixed_precision
     def decode(self, feature: torch.Tensor) -> Dict[str, torch.Tensor]:
@@ -262,10 +278,22 @@ class WorldModel(nn.Module):
         raw["image"] = F.mse_loss(self.image_decoder(inp["decoder"]), target, reduction="sum") / lead.numel()
         raw["vector"] = (self.vector_decoder(inp["decoder"]) - symlog(b.vector)).pow(2).sum(-1).mean()
 
-        # reward (Eq. 16) and continue heads read (s_t, a_t); masked to rows carrying a transition,
-        # terminal rows weighted by world_model.terminal_weight (1 = the paper's plain mean)
-        valid = b.valid
-        mask = valid if cfg.terminal_weight == 1.0 else valid * (1.0 + (cfg.terminal_weight - 1.0) * b.terminated)
+        # reward (Eq. 16) and continue heads, one row per transition t (see the alignment above):
+        # read (s_t, a_t), or s_{t+1} with head_input='next_state' (then the targets of rows 0..T-2);
+        # masked to rows carrying a transition, terminal rows weighted by world_model.terminal_weight
+        # (1 = the paper's plain mean)
+        if cfg.head_input == "next_state":
+            def rows(x: torch.Tensor) -> torch.Tensor:
+                return x[:, :-1]
+
+            head_x = {g: self._head_input(None, None, inp[g][:, 1:]) for g in ("reward", "cont")}
+        else:
+            def rows(x: torch.Tensor) -> torch.Tensor:
+                return x
+
+            head_x = {g: self._head_input(inp[g], b.action) for g in ("reward", "cont")}
+        valid, terminated = rows(b.valid), rows(b.terminated)
+        mask = valid if cfg.terminal_weight == 1.0 else valid * (1.0 + (cfg.terminal_weight - 1.0) * terminated)
         denom = mask.sum().clamp(min=1.0)
 
         def masked_mean(x: torch.Tensor) -> torch.Tensor:
@@ -275,15 +303,16 @@ class WorldModel(nn.Module):
             return (x * valid).sum() / valid.sum().clamp(min=1.0)
 
         # one loss per declared reward part: MSE, or two-hot cross-entropy (paper Eq. 16 for the three)
-        reward_out = self._reward_outputs(self._head_input(inp["reward"], b.action))
+        reward_out = self._reward_outputs(head_x["reward"])
         for p in self.reward_parts:
+            target_r = rows(b.rewards[p.name])
             if p.loss == "mse":
-                raw[p.name] = masked_mean((reward_out[p.name] - b.rewards[p.name]).pow(2))
+                raw[p.name] = masked_mean((reward_out[p.name] - target_r).pow(2))
             else:
-                raw[p.name] = masked_mean(twohot_cross_entropy(reward_out[p.name], b.rewards[p.name], self.bins,
+                raw[p.name] = masked_mean(twohot_cross_entropy(reward_out[p.name], target_r, self.bins,
                                                                cfg.twohot_decode))
-        cont_logit = self.cont_head(self._head_input(inp["cont"], b.action)).squeeze(-1)
-        cont_target = b.cont
+        cont_logit = self.cont_head(head_x["cont"]).squeeze(-1)
+        cont_target = rows(b.cont)
         raw["cont"] = masked_mean(F.binary_cross_entropy_with_logits(cont_logit, cont_target, reduction="none"))
 
         # KL balancing (DreamerV3) with free bits, per step, then mean over (B, T)
@@ -302,7 +331,7 @@ class WorldModel(nn.Module):
             mt["post_entropy"] = self.rssm.entropy(post).mean()
             mt["prior_entropy"] = self.rssm.entropy(prior).mean()
             r_pred = sum_parts(self._expected_rewards(reward_out))
-            mt["reward_mae"] = valid_mean((r_pred - b.reward).abs())
+            mt["reward_mae"] = valid_mean((r_pred - rows(b.reward)).abs())
             mt["cont_acc"] = valid_mean(((cont_logit > 0).float() == cont_target).float())
         return losses, post, mt
 

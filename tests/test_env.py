@@ -357,3 +357,74 @@ def test_worker_runs_env_and_reports_death():
         assert info["map_seed"] == 1002
     finally:
         worker.close()
+
+
+_ORPHAN_PARENT = """
+import sys, time
+from dreamer_sac.envs.config import EnvConfig
+from dreamer_sac.envs.workers import EnvFactory, EnvWorker
+if __name__ == "__main__":
+    worker = EnvWorker(EnvFactory(EnvConfig(horizon=20), "test"), timeout=30)
+    print("ready", worker.pid, flush=True)
+    time.sleep(600)
+"""
+
+
+def _children(pid: int) -> list:
+    kids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        kids.append(int(entry))
+            except (OSError, ValueError, IndexError):
+                pass
+    return kids
+
+
+def _wait_gone(pids, seconds: float) -> list:
+    import time
+
+    deadline = time.monotonic() + seconds
+    alive = list(pids)
+    while alive and time.monotonic() < deadline:
+        time.sleep(0.5)
+        alive = [p for p in alive if os.path.exists(f"/proc/{p}") and
+                 open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"]
+    return alive
+
+
+@pytest.mark.parametrize("when", ["during_start", "after_start"])
+def test_worker_exits_when_its_parent_is_killed(tmp_path, when):
+    """A trainer stopped with SIGTERM runs no clean-up; its simulator worker must not live on. It
+    ends on the closed pipe (after finishing a start in progress: minutes on a loaded machine)."""
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "parent.py"
+    script.write_text(_ORPHAN_PARENT)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                              env={**os.environ, "PYTHONPATH": root})
+    try:
+        if when == "after_start":
+            line = parent.stdout.readline()
+            assert line.startswith("ready"), line
+        deadline = time.monotonic() + 60
+        kids = []
+        while not kids and time.monotonic() < deadline:
+            time.sleep(0.2)
+            kids = _children(parent.pid)
+        assert kids, "the parent started no worker"
+        time.sleep(1.0)
+        kids = _children(parent.pid)
+        parent.terminate()
+        parent.wait(30)
+        assert _wait_gone(kids, 300) == [], f"worker processes {kids} outlived their parent by 300 s"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        for pid in _children(parent.pid):
+            os.kill(pid, 9)

@@ -197,7 +197,7 @@ def test_reach_weighting_weighs_imagined_rows_by_the_product_of_earlier_continue
     post, _ = agent.world_model.observe(batch.image, batch.vector, batch.action, batch.is_first)
     conts = torch.tensor([0.5, 0.2, 0.9])
 
-    def heads(feat, action):  # continue 0.5, 0.2, 0.9 at k = 0, 1, 2 for every start
+    def heads(feat, action, next_feat=None):  # continue 0.5, 0.2, 0.9 at k = 0, 1, 2 for every start
         shape = feat.shape[:-1]
         c = conts.view(-1, *([1] * (len(shape) - 1))).expand(shape)
         return {"reward": torch.zeros(shape), "cont": c}

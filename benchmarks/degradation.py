@@ -9,7 +9,9 @@ Two parts:
               min(Q1, Q2)(posterior feature, action), the realized discounted return
               G_t = sum_k gamma^k r_{t+k} (env reward incl. terminal penalties; truncated at the
               episode end, so it under-counts time-outs), and the world model's predicted reward,
-              r_term and continue probability for (feature, action).
+              r_term and continue probability of the transition, as imagination would predict it:
+              heads(s_t, a_t), or with world_model.head_input='next_state' heads at the prior
+              s_{t+1} = imagine_step(s_t, a_t) (latent mode).
 
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/degradation.py probe RUN/checkpoints/ckpt_000010000 \
         --episodes 5 --out OUT.json
@@ -30,6 +32,14 @@ METRIC_KEYS = ["train/sac/alpha", "train/sac/entropy", "train/sac/q_mean", "trai
                "train/sac/real_rows", "train/sac/imagined_rows", "train/wm/reward_mae", "train/wm/cont_acc",
                "train/episode/avg_speed_kmh", "train/episode/crash", "train/episode/return"]
 EVAL_KEYS = ["eval/return_mean", "eval/crash_rate", "eval/avg_speed_kmh", "eval/success_rate", "eval/episodes"]
+
+
+def predicted_heads(wm, state, action):
+    """The heads of the transition (s_t, a_t) as imagination sees it (``WorldModelAgent.imagine``):
+    at (s_t, a_t), or at the prior of s_{t+1} (mode) when the heads read the next state."""
+    feat = wm.feature(state)
+    nxt = wm.feature(wm.imagine_step(state, action, sample=False))
+    return feat, wm.heads(feat, action, nxt)
 
 
 def metrics(runs, lo=4000, hi=10000, bin_size=1000):
@@ -83,17 +93,16 @@ def probe(ckpt, episodes, offset, scenarios, also=None):
             while True:
                 action = policy.act(obs)  # filters the posterior with obs, acts on its feature
                 with torch.no_grad():
-                    feat = wm.feature(policy._state)
-                    a = torch.as_tensor(action[None], dtype=feat.dtype, device=feat.device)
+                    a = torch.as_tensor(action[None], dtype=torch.float32, device=wm.device)
+                    feat, heads = predicted_heads(wm, policy._state, a)
                     q1, q2 = agent.sac.critic(feat, a)
-                    heads = wm.heads(feat, a)
                 if other is not None:
                     _, o_state = other.act({k: np.asarray(v)[None] for k, v in obs.items()}, o_prev, np.array([o_first]),
                                            o_state, explore=False)
                     with torch.no_grad():
-                        of = other.world_model.feature(o_state)
-                        oa = torch.as_tensor(action[None], dtype=of.dtype)
-                        oq = torch.minimum(*other.sac.critic(of, oa)); oh = other.world_model.heads(of, oa)
+                        oa = torch.as_tensor(action[None], dtype=torch.float32)
+                        of, oh = predicted_heads(other.world_model, o_state, oa)
+                        oq = torch.minimum(*other.sac.critic(of, oa))
                     rec["o_q"].append(float(oq)); rec["o_pred_r_term"].append(float(oh["r_term"]))
                     rec["o_pred_cont"].append(float(oh["cont"]))
                     o_prev, o_first = np.asarray(action[None], np.float32), False

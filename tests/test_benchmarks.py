@@ -59,3 +59,31 @@ def test_summarize_renders_the_committed_results():
     assert want in text  # the table shows the JSON's numbers, not hand-typed ones
     for heading in ("Target 1", "Target 2", "Target 3", "Target 4"):
         assert heading in text
+
+
+def test_crash_data_counts_vehicle_crash_rows_by_lidar_hit(tmp_path):
+    """benchmarks/crash_data.py replay: a terminal penalty row with a LiDAR hit within 6 m is a
+    vehicle crash, one without is a departure; hand-made replay of two episodes."""
+    import numpy as np
+
+    n = 8  # episode A: rows 0-2 + final row 3 (crash); episode B: rows 4-6 + final row 7 (off road)
+    vector = np.ones((n, 125), np.float32)
+    vector[:, 120] = 0.5  # 40 km/h
+    vector[2, 30] = 3.0 / 50.0  # a hit 3 m away on the crash row
+    r_term = np.zeros(n, np.float32)
+    r_term[[2, 6]] = -40.0
+    terminated = np.zeros(n, np.float32)
+    terminated[[2, 6]] = 1.0
+    is_last = np.zeros(n, np.float32)
+    is_last[[3, 7]] = 1.0
+    (tmp_path / "replay").mkdir()
+    np.savez(tmp_path / "replay" / "chunk_000000_x.npz", vector=vector, r_term=r_term, terminated=terminated,
+             is_last=is_last)
+    out = subprocess.run([sys.executable, str(BENCH / "crash_data.py"), "replay", str(tmp_path)], cwd=ROOT,
+                         check=True, capture_output=True, text=True, timeout=120).stdout
+    d = json.loads(out)
+    assert d["rows"] == n
+    first = d["windows"][0]
+    assert first["env_steps"] == [0, 6] and first["penalty_rows"] == 2 and first["vehicle_crash_rows"] == 1
+    assert first["speed_kmh_at_vehicle_crashes"] == [40.0]
+    assert d["speed_kmh_percentiles"]["50"] == 40.0

@@ -428,3 +428,18 @@ def test_worker_exits_when_its_parent_is_killed(tmp_path, when):
             parent.kill()
         for pid in _children(parent.pid):
             os.kill(pid, 9)
+
+
+def test_scripted_action_follows_the_lane_at_the_target_speed(driving_env):
+    """The scripted prefill policy (train.prefill_policy=scripted) on the real task: it stays on
+    the road and approaches the target speed on the straight start block."""
+    env = driving_env()
+    env.reset(options={"scenario": 0})
+    for _ in range(15):
+        action = env.scripted_action(30.0)
+        assert action.shape == (2,) and action.dtype == np.float32 and np.all(np.abs(action) <= 1.0)
+        obs, reward, terminated, truncated, info = env.step(action)
+        assert not info["out_of_road"]
+        if terminated:
+            break
+    assert 20.0 < info["speed_kmh"] < 40.0

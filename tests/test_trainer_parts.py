@@ -53,3 +53,64 @@ def test_build_trainer_is_one_call_from_a_config(tmp_path):
         assert trainer.replay.capacity == cfg.train.replay_rows
     finally:
         trainer.close()
+
+
+def test_scripted_prefill_acts_with_the_envs_scripted_action_plus_noise(tmp_path):
+    """train.prefill_policy=scripted: every prefill action is the env's scripted_action at this
+    episode's target speed (drawn per episode from [0.5, 1.5] x prefill_speed_kmh) plus N(0, 0.1)
+    noise, clipped; reconstructed here from the same generator the trainer seeds (seed + 1)."""
+    import numpy as np
+
+    from dreamer_sac.envs.fake import FakeDrivingEnv
+    from dreamer_sac.training.loop import SCRIPTED_PREFILL_NOISE
+
+    cfg = resolve("sac", "debug", ["env.kind=fake", "env.horizon=12", "train.async_env=false", "train.threads=1",
+                                   "train.precision=fp32", "train.tensorboard=false", "train.total_steps=20",
+                                   "train.prefill=20", "train.log_every=0", "train.final_eval_episodes=0",
+                                   "train.eval_every=0", "train.checkpoint_every=0", "train.prefill_policy=scripted",
+                                   "train.prefill_speed_kmh=30", "seed=5"])
+    trainer = build_trainer(cfg, make_agent(cfg, "cpu"), tmp_path, progress=False)
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    rows = trainer.replay.gather(np.array([trainer.replay.oldest]), trainer.replay.total_added, "cpu")
+    actions, is_last = rows.action[0].numpy(), rows.is_last[0].numpy()
+    rng = np.random.default_rng(5 + 1)
+    env = FakeDrivingEnv(cfg.env, "train")
+    env.reset(seed=5)
+    speed, expected, speeds = 30.0 * rng.uniform(0.5, 1.5), [], []
+    speeds.append(speed)
+    for t in range(len(actions)):
+        if is_last[t]:  # final-observation row: the next episode starts with a new target speed
+            env.reset()
+            speed = 30.0 * rng.uniform(0.5, 1.5)
+            speeds.append(speed)
+            expected.append(np.zeros(2, np.float32))
+            continue
+        a = np.clip(env.scripted_action(speed) + rng.normal(0.0, SCRIPTED_PREFILL_NOISE, 2), -1, 1).astype(np.float32)
+        expected.append(a)
+        env.step(a)
+    np.testing.assert_allclose(actions, np.stack(expected), atol=1e-6)
+    assert len(speeds) >= 2 and all(15.0 <= s <= 45.0 for s in speeds)  # several episodes, each its own speed
+
+
+def test_scripted_prefill_needs_an_env_with_a_scripted_action(tmp_path):
+    import pytest
+
+    from dreamer_sac.config import ConfigError
+    from dreamer_sac.envs.fake import FakeDrivingEnv
+    from dreamer_sac.envs.kinds import register_env
+
+    class NoScript(FakeDrivingEnv):
+        scripted_action = None
+
+    register_env("fake-noscript", NoScript, replace=True)
+    cfg = resolve("sac", "debug", ["env.kind=fake-noscript", "train.async_env=false", "train.threads=1",
+                                   "train.tensorboard=false", "train.prefill_policy=scripted"])
+    trainer = build_trainer(cfg, make_agent(cfg, "cpu"), tmp_path, progress=False)
+    try:
+        with pytest.raises(ConfigError, match="prefill_policy='scripted'.*scripted_action"):
+            trainer.run()
+    finally:
+        trainer.close()

@@ -312,6 +312,13 @@ class MetaDriveCCEnv(gym.Env):
             self._env = None
 
     # ------------------------------------------------------------------ helpers
+    def scripted_action(self, speed_kmh: float) -> np.ndarray:
+        """The scripted prefill policy (``train.prefill_policy=scripted``): a pure-pursuit lane
+        follower at ``speed_kmh`` without obstacle avoidance (``envcheck.lane_follow_action``)."""
+        from dreamer_sac.envcheck import lane_follow_action
+
+        return lane_follow_action(self, speed_kmh)
+
     @property
     def vehicle(self):
         return self._env.agent

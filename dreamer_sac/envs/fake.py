@@ -121,6 +121,15 @@ class FakeDrivingEnv(gym.Env):
         }
         return self._obs(), float(r_eff + r_lane + r_term), terminated, truncated, info
 
+    def scripted_action(self, speed_kmh: float) -> np.ndarray:
+        """The scripted prefill policy (``train.prefill_policy=scripted``): throttle towards
+        ``speed_kmh`` (capped at V_MAX) and steer so that the next y is 0 (the drift countered)."""
+        target = min(speed_kmh / 3.6, V_MAX)
+        throttle = float(np.clip((target - self._v) / ACCEL, -1.0, 1.0))
+        v = float(np.clip(self._v + ACCEL * throttle, 0.0, V_MAX))
+        steer = float(np.clip(-(self._y + self._drift * v / V_MAX) / STEER, -1.0, 1.0))
+        return np.array([steer, throttle], dtype=np.float32)
+
     def render(self):
         return np.ascontiguousarray(self._obs()["image"][:3].transpose(1, 2, 0))
 

@@ -10,6 +10,17 @@ from typing import Optional
 class TrainConfig:
     total_steps: int = field(default=40_000, metadata={"range": ">= 1", "help": "Environment steps to train for (paper: 40,000)."})
     prefill: int = field(default=1_000, metadata={"range": ">= 0", "help": "Random-action env steps before learning starts (not in paper)."})
+    prefill_policy: str = field(
+        default="random",
+        metadata={"help": "How the prefill steps act: 'random' = uniform actions (they mostly leave the road slowly); "
+                          "'scripted' = the environment's scripted_action(speed_kmh) (MetaDrive: a pure-pursuit lane "
+                          "follower without obstacle avoidance, which runs into slower traffic) plus N(0, 0.1) noise, "
+                          "at a target speed drawn per episode, so the world model sees vehicle crashes from the "
+                          "start (issue 12, cause 6). Not in the paper.",
+                  "choices": ("random", "scripted")})
+    prefill_speed_kmh: float = field(
+        default=40.0, metadata={"range": "> 0", "help": "prefill_policy='scripted': mean target speed; each episode "
+                                                        "draws its own uniformly from [0.5, 1.5] x this."})
     train_ratio: float = field(
         default=1.0, metadata={"range": "> 0", "help": "Training iterations per env step after prefill (paper: 1, Algorithm 1). "
                                        "0.25 = one iteration every 4 steps; 2 = two per step."})

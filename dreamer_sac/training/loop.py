@@ -42,6 +42,8 @@ from dreamer_sac.utils.atomic import atomic_write_json, json_safe
 from dreamer_sac.utils import timing
 from dreamer_sac.utils.rundir import RunDir
 
+SCRIPTED_PREFILL_NOISE = 0.1  # std of the Gaussian noise on train.prefill_policy=scripted actions
+
 MakeEnv = Callable[[str], Callable[[], Any]]  # scenario set name -> picklable env factory
 
 
@@ -80,6 +82,7 @@ class _Episode:
     stats: EpisodeStats
     is_first: bool = True
     agent_state: Any = None
+    prefill_speed_kmh: float = 0.0  # train.prefill_policy=scripted: this episode's target speed
 
 
 @dataclass
@@ -203,12 +206,19 @@ class Trainer:
 
     def _new_episode(self, obs: Dict[str, np.ndarray]) -> None:
         self._episode = _Episode(obs, np.zeros(self.action_dim, np.float32), EpisodeStats(self.replay.reward_parts))
+        if self.tcfg.prefill_policy == "scripted" and self.counters["step"] < self.prefill:
+            # drawn only by the scripted prefill, so the random prefill's stream is unchanged
+            self._episode.prefill_speed_kmh = float(self.tcfg.prefill_speed_kmh * self.action_rng.uniform(0.5, 1.5))
 
     def _act(self) -> np.ndarray:
         """The action at the current observation: random during prefill, else the agent's."""
         ep = self._episode
         if self.counters["step"] < self.prefill:
             ep.agent_state = None
+            if self.tcfg.prefill_policy == "scripted":
+                scripted = np.asarray(self._train_env.call("scripted_action", ep.prefill_speed_kmh), np.float32)
+                noise = self.action_rng.normal(0.0, SCRIPTED_PREFILL_NOISE, self.action_dim)
+                return np.clip(scripted + noise, -1.0, 1.0).astype(np.float32)
             return random_actions(self.action_rng, 1, self.action_dim)[0]
         action, ep.agent_state = self.agent.act({k: v[None] for k, v in ep.obs.items()}, ep.prev_action[None],
                                                 np.array([ep.is_first or ep.agent_state is None]), ep.agent_state,
@@ -324,6 +334,13 @@ class Trainer:
     # ------------------------------------------------------------------ environments
     def _make_train_env(self):
         factory = self.make_env("train")
+        env_class = getattr(factory, "env_class", None)
+        if self.prefill and self.tcfg.prefill_policy == "scripted" and env_class is not None \
+                and not callable(getattr(env_class, "scripted_action", None)):
+            from dreamer_sac.config import ConfigError
+
+            raise ConfigError(f"train.prefill_policy='scripted': the environment {env_class.__name__} has no "
+                              f"scripted_action(speed_kmh) method; use train.prefill_policy=random or add one")
         if self.tcfg.async_env:
             return EnvWorker(factory, timeout=self.tcfg.env_timeout, name="train-env")
         return LocalEnv(factory)

@@ -10,18 +10,7 @@ from typing import Any, Dict
 import numpy as np
 
 from dreamer_sac.envs.config import SCENARIO_SETS, EnvConfig
-
-
-def lane_follow_action(env, speed_kmh: float = 30.0) -> np.ndarray:
-    """A scripted pure-pursuit lane follower (no obstacle avoidance), for smoke runs and demos."""
-    vehicle = env.vehicle
-    lane = vehicle.lane
-    s, lateral = lane.local_coordinates(vehicle.position)
-    target_heading = lane.heading_theta_at(s + 8.0)
-    error = (target_heading - vehicle.heading_theta + np.pi) % (2 * np.pi) - np.pi
-    steer = float(np.clip(1.5 * error - 0.15 * lateral, -1.0, 1.0))
-    throttle = float(np.clip(0.1 * (speed_kmh - vehicle.speed_km_h), -1.0, 1.0))
-    return np.array([steer, throttle], dtype=np.float32)
+from dreamer_sac.envs.driving import lane_follow_action
 
 
 def measure(config: EnvConfig, scenarios: str = "train", steps: int = 300, policy: str = "lane") -> Dict[str, Any]:

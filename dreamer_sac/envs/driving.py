@@ -50,6 +50,18 @@ def metadrive_assets_present() -> bool:
     return os.path.isdir(os.path.join(path, "models")) and os.path.isdir(os.path.join(path, "textures"))
 
 
+def lane_follow_action(env, speed_kmh: float = 30.0) -> np.ndarray:
+    """A scripted pure-pursuit lane follower (no obstacle avoidance), for smoke runs and demos."""
+    vehicle = env.vehicle
+    lane = vehicle.lane
+    s, lateral = lane.local_coordinates(vehicle.position)
+    target_heading = lane.heading_theta_at(s + 8.0)
+    error = (target_heading - vehicle.heading_theta + np.pi) % (2 * np.pi) - np.pi
+    steer = float(np.clip(1.5 * error - 0.15 * lateral, -1.0, 1.0))
+    throttle = float(np.clip(0.1 * (speed_kmh - vehicle.speed_km_h), -1.0, 1.0))
+    return np.array([steer, throttle], dtype=np.float32)
+
+
 def _signed_angle(a: float, b: float) -> float:
     """a - b wrapped to (-pi, pi]."""
     d = (a - b + math.pi) % (2.0 * math.pi) - math.pi
@@ -314,9 +326,7 @@ class MetaDriveCCEnv(gym.Env):
     # ------------------------------------------------------------------ helpers
     def scripted_action(self, speed_kmh: float) -> np.ndarray:
         """The scripted prefill policy (``train.prefill_policy=scripted``): a pure-pursuit lane
-        follower at ``speed_kmh`` without obstacle avoidance (``envcheck.lane_follow_action``)."""
-        from dreamer_sac.envcheck import lane_follow_action
-
+        follower at ``speed_kmh`` without obstacle avoidance (:func:`lane_follow_action`)."""
         return lane_follow_action(self, speed_kmh)
 
     @property

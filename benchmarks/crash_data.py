@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import glob
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -69,16 +68,8 @@ def geometry(ckpt: str, episodes: int) -> dict:
             while True:
                 action = policy.act(obs)
                 v = env.vehicle
-                fwd = np.array([math.cos(v.heading_theta), math.sin(v.heading_theta)])
-                left = np.array([-fwd[1], fwd[0]])
-                near = []
-                for o in env.metadrive.engine.traffic_manager.vehicles:
-                    if o is v:
-                        continue
-                    d = np.asarray(o.position) - np.asarray(v.position)
-                    lon, lat = float(d @ fwd), float(d @ left)
-                    if abs(lon) < 15 and abs(lat) < 5:
-                        near.append({"lon_m": round(lon, 2), "lat_m": round(lat, 2), "speed_kmh": round(float(o.speed_km_h), 1)})
+                near = [{"lon_m": round(o["lon_m"], 2), "lat_m": round(o["lat_m"], 2), "speed_kmh": round(o["speed_kmh"], 1)}
+                        for o in env.traffic() if abs(o["lon_m"]) < 15 and abs(o["lat_m"]) < 5]
                 before = {"ego_speed_kmh": round(float(v.speed_km_h), 1), "action": [round(float(a), 3) for a in action],
                           "lidar_min_m": round(float(obs["vector"][:RAYS].min() * RANGE_M), 2), "traffic": near}
                 obs, reward, terminated, truncated, info = env.step(action)

@@ -38,7 +38,7 @@ def predicted_heads(wm, state, action):
     """The heads of the transition (s_t, a_t) as imagination sees it (``WorldModelAgent.imagine``):
     at (s_t, a_t), or at the prior of s_{t+1} (mode) when the heads read the next state."""
     feat = wm.feature(state)
-    nxt = wm.feature(wm.imagine_step(state, action, sample=False))
+    nxt = wm.feature(wm.imagine_step(state, action, sample=False)) if wm.cfg.head_input == "next_state" else None
     return feat, wm.heads(feat, action, nxt)
 
 

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import glob
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -65,17 +64,9 @@ class Recorder:
         fl = nav.final_lane
         long_f, lat_f = fl.local_coordinates(v.position)
         width, lanes = nav.get_current_lane_width(), nav.get_current_lane_num()
-        heading = np.array([math.cos(v.heading_theta), math.sin(v.heading_theta)])
-        left = np.array([-heading[1], heading[0]])
-        ahead, nearest = None, None
-        for o in self.md.engine.traffic_manager.vehicles:
-            if o is v:
-                continue
-            d = np.asarray(o.position) - np.asarray(v.position)
-            nearest = float(np.hypot(*d)) if nearest is None else min(nearest, float(np.hypot(*d)))
-            lon, lat = float(d @ heading), float(d @ left)
-            if lon > 0 and abs(lat) < 2.5 and (ahead is None or lon < ahead):
-                ahead = lon
+        traffic = self.env.traffic()
+        nearest = min((o["distance_m"] for o in traffic), default=None)
+        ahead = min((o["lon_m"] for o in traffic if o["lon_m"] > 0 and abs(o["lat_m"]) < 2.5), default=None)
         img = obs["image"]
         on_final = v.lane_index[:2] == fl.index[:2]
         return {

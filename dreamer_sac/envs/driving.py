@@ -181,8 +181,9 @@ def _build_metadrive_class():
                 lane = nav.current_ref_lanes[0]
                 forward = not nav.current_road.is_negative_road()
             long_last, _ = lane.local_coordinates(vehicle.last_position)
-            long_now, _ = lane.local_coordinates(vehicle.position)
-            _, lateral_now = vehicle.lane.local_coordinates(vehicle.position)
+            long_now, lateral_now = lane.local_coordinates(vehicle.position)
+            if lane is not vehicle.lane:
+                _, lateral_now = vehicle.lane.local_coordinates(vehicle.position)
             flags = self.termination_flags(vehicle)
             parts = RewardParts(
                 r_eff=efficiency_reward(long_now - long_last, vehicle.speed_km_h, vehicle.max_speed_km_h, forward,
@@ -328,6 +329,21 @@ class MetaDriveCCEnv(gym.Env):
         """The scripted prefill policy (``train.prefill_policy=scripted``): a pure-pursuit lane
         follower at ``speed_kmh`` without obstacle avoidance (:func:`lane_follow_action`)."""
         return lane_follow_action(self, speed_kmh)
+
+    def traffic(self) -> list:
+        """Every other vehicle in the ego's frame (for analysis): dicts with ``lon_m`` (ahead > 0),
+        ``lat_m`` (left > 0), ``distance_m`` (centre to centre) and ``speed_kmh``."""
+        v = self.vehicle
+        fwd = np.array([math.cos(v.heading_theta), math.sin(v.heading_theta)])
+        left = np.array([-fwd[1], fwd[0]])
+        out = []
+        for o in self._env.engine.traffic_manager.vehicles:
+            if o is v:
+                continue
+            d = np.asarray(o.position) - np.asarray(v.position)
+            out.append({"lon_m": float(d @ fwd), "lat_m": float(d @ left), "distance_m": float(np.hypot(*d)),
+                        "speed_kmh": float(o.speed_km_h)})
+        return out
 
     @property
     def vehicle(self):

@@ -282,16 +282,12 @@ class WorldModel(nn.Module):
         # read (s_t, a_t), or s_{t+1} with head_input='next_state' (then the targets of rows 0..T-2);
         # masked to rows carrying a transition, terminal rows weighted by world_model.terminal_weight
         # (1 = the paper's plain mean)
-        if cfg.head_input == "next_state":
-            def rows(x: torch.Tensor) -> torch.Tensor:
-                return x[:, :-1]
+        last = -1 if cfg.head_input == "next_state" else None  # next_state: rows 0..T-2 carry a target
 
-            head_x = {g: self._head_input(None, None, inp[g][:, 1:]) for g in ("reward", "cont")}
-        else:
-            def rows(x: torch.Tensor) -> torch.Tensor:
-                return x
+        def rows(x: torch.Tensor) -> torch.Tensor:
+            return x[:, :last]
 
-            head_x = {g: self._head_input(inp[g], b.action) for g in ("reward", "cont")}
+        head_x = {g: self._head_input(inp[g], b.action, inp[g][:, 1:]) for g in ("reward", "cont")}
         valid, terminated = rows(b.valid), rows(b.terminated)
         mask = valid if cfg.terminal_weight == 1.0 else valid * (1.0 + (cfg.terminal_weight - 1.0) * terminated)
         denom = mask.sum().clamp(min=1.0)

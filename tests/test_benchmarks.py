@@ -87,3 +87,34 @@ def test_crash_data_counts_vehicle_crash_rows_by_lidar_hit(tmp_path):
     assert first["env_steps"] == [0, 6] and first["penalty_rows"] == 2 and first["vehicle_crash_rows"] == 1
     assert first["speed_kmh_at_vehicle_crashes"] == [40.0]
     assert d["speed_kmh_percentiles"]["50"] == 40.0
+
+
+def test_crash_probe_labels_and_auc_hand_computed():
+    """benchmarks/crash_probe.py: the vehicle-crash label (terminal penalty with a LiDAR hit within
+    6 m), the crash-within-k label stays inside its episode, and the Mann-Whitney AUC with ties."""
+    import numpy as np
+
+    sys.path.insert(0, str(BENCH))
+    import crash_probe
+
+    n = 8  # episode A: rows 0-2 + final row 3 (vehicle crash on row 2); B: rows 4-6 + final 7 (off road on 6)
+    vector = np.ones((n, 125), np.float32)
+    vector[2, 30] = 3.0 / 50.0
+    r_term = np.zeros(n, np.float32)
+    r_term[[2, 6]] = -40.0
+    terminated = np.zeros(n, np.float32)
+    terminated[[2, 6]] = 1.0
+    is_first = np.zeros(n, np.float32)
+    is_first[[0, 4]] = 1.0
+    is_last = np.zeros(n, np.float32)
+    is_last[[3, 7]] = 1.0
+    lab = crash_probe.labels({"vector": vector, "r_term": r_term, "terminated": terminated, "is_first": is_first,
+                              "is_last": is_last}, within=3)
+    assert lab["valid"].tolist() == [1, 1, 1, 0, 1, 1, 1, 0]
+    assert lab["crash"].tolist() == [0, 0, 1, 0, 0, 0, 0, 0]
+    assert lab["crash_within_3"].tolist() == [1, 1, 1, 0, 0, 0, 0, 0]
+    # positives 0.9, 0.5 against negatives 0.1, 0.5, 0.2: 0.9 wins 3 pairs, 0.5 wins 2 and ties 1 -> 5.5 / 6
+    y = np.array([1, 1, 0, 0, 0], bool)
+    assert crash_probe.auc(np.array([0.9, 0.5, 0.1, 0.5, 0.2]), y) == (3 + 2 + 0.5) / 6
+    assert crash_probe.auc(np.array([1.0, 2.0, 3.0, 4.0, 5.0]), y) == 0.0
+    assert crash_probe.auc(np.array([1.0, 2.0]), np.array([1, 1], bool)) is None

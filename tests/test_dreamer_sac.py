@@ -139,6 +139,28 @@ def test_update_runs_and_imagined_data_is_discarded(monkeypatch):
     assert any(not torch.equal(b, p) for b, p in zip(before, agent.sac.critic.parameters()))
 
 
+def test_actor_critic_updates_repeat_the_sac_step_on_one_world_model_batch(monkeypatch):
+    """dreamer_sac.actor_critic_updates=3: one world-model update, then three SAC updates, each on rows
+    built anew (fresh rollouts of the current actor, so the critic's inputs differ between them)."""
+    agent = tiny_agent(horizon=2)
+    agent.cfg.actor_critic_updates = 3
+    replay = filled_replay()
+    wm_steps, sac_rows = [], []
+    wm_step, sac_update = agent.world_model.train_step, agent.sac.update
+    monkeypatch.setattr(agent.world_model, "train_step", lambda batch: wm_steps.append(1) or wm_step(batch))
+    monkeypatch.setattr(agent.sac, "update", lambda rows: sac_rows.append(rows.critic_feat.clone()) or sac_update(rows))
+    metrics = agent.update(replay)
+    assert len(wm_steps) == 1 and len(sac_rows) == 3
+    n_real = int(metrics["sac/real_rows"])
+    assert all(r.shape == sac_rows[0].shape for r in sac_rows) and sac_rows[0].shape[0] == n_real + B * T * 2
+    # the real rows are the same posterior features every time; the imagined ones come from the actor
+    # after each update (its parameters changed), so they differ
+    assert all(torch.equal(r[:n_real], sac_rows[0][:n_real]) for r in sac_rows)
+    assert not torch.equal(sac_rows[1][n_real:], sac_rows[2][n_real:])
+    with pytest.raises(Exception, match="actor_critic_updates"):
+        DreamerSACConfig(actor_critic_updates=0).validate()
+
+
 def test_act_filters_state_and_eval_is_deterministic():
     agent = tiny_agent()
     rng = np.random.default_rng(0)

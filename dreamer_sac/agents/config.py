@@ -71,6 +71,13 @@ class DreamerSACConfig:
         metadata={"help": "Weight of imagined transition k in the critic and actor losses: 'none' = 1 (paper), "
                           "'reach' = prod_{j<k} c_j, the predicted probability that it is reached (DreamerV3-style).",
                   "choices": ("none", "reach")})
+    actor_critic_updates: int = field(
+        default=1,
+        metadata={"range": ">= 1",
+                  "help": "SAC updates (critic, actor, alpha, Polyak) per world-model update, each on fresh "
+                          "imagined rollouts of the current actor from the same posterior starts and on the same "
+                          "real transitions with re-computed targets (paper: 1, Algorithm 1; > 1 is the "
+                          "policy-update ratio of MBPO)."})
 
     CONFIG_BLOCK = "dreamer_sac"  # the name check_fields gives the fields in its messages
 

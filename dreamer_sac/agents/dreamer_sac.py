@@ -15,6 +15,7 @@ One iteration (:meth:`DreamerSACAgent.update`):
    Every row weighs 1 (the paper); ``imagined_weighting='reach'`` weighs imagined row k by
    prod_{j<k} c_j in the critic, actor and alpha losses;
 5. the imagined data is local to this call and is discarded when it returns.
+   ``actor_critic_updates=U`` repeats steps 2-4 U times on the same world-model batch (the paper: 1).
 
 Real : imagined = (B*(T-1) valid rows) : (B*T*H) ~ 1 : H by construction.
 
@@ -166,8 +167,12 @@ class DreamerSACAgent(WorldModelAgent):
     # ------------------------------------------------------------------ learning
     def update(self, replay) -> Dict[str, float]:
         batch, posterior, wm_metrics = self.world_model_step(replay)
-        rows = build_sac_rows(self, posterior, batch)
-        sac_metrics = self.sac.update(rows)
+        # dreamer_sac.actor_critic_updates SAC updates on this world-model batch: each builds its rows
+        # anew (targets from the current target critics, rollouts of the current actor); the
+        # metrics are the last update's
+        for _ in range(self.cfg.actor_critic_updates):
+            rows = build_sac_rows(self, posterior, batch)
+            sac_metrics = self.sac.update(rows)
         metrics = {f"wm/{k}": v for k, v in wm_metrics.items()}
         metrics.update({f"sac/{k}": v for k, v in sac_metrics.items()})
         metrics["sac/real_rows"] = float(rows.n_real)

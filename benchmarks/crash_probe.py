@@ -77,6 +77,8 @@ def features(wm, rep: Dict[str, np.ndarray], chunk: int = 512):
 
     from dreamer_sac.utils.precision import autocast
 
+    if wm.cfg.head_input == "next_state":
+        raise SystemExit("crash_probe.py scores the heads at (s_t, a_t): a world_model.head_input='state_action' model")
     n = len(rep["action"])
     with torch.no_grad(), autocast(wm.precision, wm.device):
         embed = torch.cat([wm.encode(torch.as_tensor(rep["image"][i:i + chunk]), torch.as_tensor(rep["vector"][i:i + chunk]))
@@ -85,9 +87,7 @@ def features(wm, rep: Dict[str, np.ndarray], chunk: int = 512):
         post, _ = wm.rssm.observe(embed[None], action[None], torch.as_tensor(rep["is_first"], device=wm.device)[None],
                                   sample=False)
         feat = wm.feature(post)[0].float()
-    if wm.cfg.head_input == "next_state":
-        raise SystemExit("crash_probe.py scores the heads at (s_t, a_t): a world_model.head_input='state_action' model")
-    cont = wm.cont(feat, action).float()
+        cont = wm.cont(feat, action).float()
     return feat.cpu().numpy(), cont.cpu().numpy()
 
 

@@ -39,6 +39,7 @@ NEAR_END_M = 8.0  # "at the end": within this many metres of the end of the fina
 STOPPED_KMH = 1.5
 PROBE_ACTIONS = {"brake": [0.0, -1.0], "coast": [0.0, 0.0], "throttle_0.3": [0.0, 0.3], "throttle_1": [0.0, 1.0]}
 FORCED_ACTION = [0.0, 0.5]
+LATE_COMPLETION = 0.85  # a stop beyond this route completion is probed too (not only within NEAR_END_M)
 
 
 def lidar_min(vector: np.ndarray, lo_deg: float, hi_deg: float, rays: int = 120, range_m: float = 50.0) -> float:
@@ -132,8 +133,11 @@ def drive(run, env, scenario, force_at_stop=False):
         a = policy.act(obs)
         if force_at_stop and forced is None:
             d = rec.dist_to_end()
-            if d is not None and d < NEAR_END_M and env.vehicle.speed_km_h < STOPPED_KMH:
-                out["probe"] = {"t": int(env.metadrive.episode_step), "dist_to_end_m": round(d, 2),
+            near_end = d is not None and d < NEAR_END_M
+            late = float(env.vehicle.navigation.route_completion) > LATE_COMPLETION
+            if (near_end or late) and env.vehicle.speed_km_h < STOPPED_KMH:
+                out["probe"] = {"t": int(env.metadrive.episode_step), "dist_to_end_m": None if d is None else round(d, 2),
+                                "route_completion": round(float(env.vehicle.navigation.route_completion), 4),
                                 "speed_kmh": round(float(env.vehicle.speed_km_h), 2),
                                 **probe(run.agent, run.agent.world_model.feature(policy._state), obs_hist, act_hist, a)}
                 forced = {"from_t": int(env.metadrive.episode_step), "action": FORCED_ACTION}
@@ -165,10 +169,18 @@ def end_stats(ep, steps):
         if s["speed_kmh"] < STOPPED_KMH and all(x["speed_kmh"] < 2.0 for x in steps[s["t"]:]):
             stop = s
             break
+    # where it stopped for good anywhere on the route: the first decision after which it never
+    # went above 2 km/h again (it may be far from the final lane)
+    anywhere = next((s for i, s in enumerate(steps) if s["speed_kmh"] < STOPPED_KMH
+                     and all(x["speed_kmh"] < 2.0 for x in steps[i:])), None)
     after = steps[t10:] if t10 is not None else []
     stall = steps[stop["t"] + 1:] if stop is not None else []  # the decisions after it stopped for good
     route = ep["route_length_m"]
     return {
+        "stopped_anywhere": None if anywhere is None else {
+            k: anywhere[k] for k in ("t", "route_completion", "route_remaining_m", "on_final_road", "lane",
+                                     "long_on_lane", "lane_length", "dist_to_end_m", "lidar_front_min_m",
+                                     "lidar_min_m", "traffic_ahead_m", "traffic_nearest_m", "road_pixels_ahead")},
         "stall_decisions": len(stall),
         "stall_throttle_mean": None if not stall else round(float(np.mean([s["throttle"] for s in stall])), 3),
         "stall_throttle_positive_share": None if not stall else round(float(np.mean([s["throttle"] > 0 for s in stall])), 3),
@@ -269,10 +281,13 @@ def main():
             assert ep["end"] == "time_out" and abs(ep["route_completion"] - eps[i]["route_completion"]) < 1e-3, \
                 f"scenario {i} did not reproduce the evaluation: {ep} vs {eps[i]}"
             keep = [s for s in steps if s["dist_to_end_m"] is not None and s["dist_to_end_m"] < args.trace_from_m]
-            keep = keep[: keep.index(next((s for s in keep if s["speed_kmh"] < STOPPED_KMH), keep[-1])) + 6] + [steps[-1]]
+            if keep:
+                keep = keep[: keep.index(next((s for s in keep if s["speed_kmh"] < STOPPED_KMH), keep[-1])) + 6] + [steps[-1]]
+            else:  # it never came within --trace-from-m of the end: its last 20 decisions
+                keep = steps[-20:]
             result["time_outs"].append({**ep, **end_stats(ep, steps), "steps": columns(keep, TRACE_KEYS)})
-            print("time-out", i, {k: result["time_outs"][-1][k] for k in ("t_stopped_for_good", "dist_to_end_at_stop_m")},
-                  flush=True)
+            print("time-out", i, {k: result["time_outs"][-1][k] for k in ("t_stopped_for_good", "dist_to_end_at_stop_m",
+                                                                            "stopped_anywhere")}, flush=True)
         for i in arrivals:
             ep, steps = drive(run, env, i)
             result["arrivals"].append({**ep, **end_stats(ep, steps)})
@@ -286,7 +301,9 @@ def main():
         env.close()
     result["replay"] = replay_check(run, args.run)
     result["seconds"] = round(time.time() - t0, 1)
-    Path(args.out).write_text(json.dumps(result, separators=(",", ":")))
+    from dreamer_sac.utils.atomic import atomic_write_text
+
+    atomic_write_text(args.out, json.dumps(result, separators=(",", ":")))
     print(f"wrote {args.out} ({Path(args.out).stat().st_size / 1024:.0f} KB) in {result['seconds']:.0f} s")
 
 

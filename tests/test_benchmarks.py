@@ -118,3 +118,23 @@ def test_crash_probe_labels_and_auc_hand_computed():
     assert crash_probe.auc(np.array([0.9, 0.5, 0.1, 0.5, 0.2]), y) == (3 + 2 + 0.5) / 6
     assert crash_probe.auc(np.array([1.0, 2.0, 3.0, 4.0, 5.0]), y) == 0.0
     assert crash_probe.auc(np.array([1.0, 2.0]), np.array([1, 1], bool)) is None
+
+
+def test_timeouts_end_stats_finds_a_stop_far_from_the_end():
+    """benchmarks/timeouts.py end_stats: the decision after which the car never went above 2 km/h
+    again, also where it never came near the final lane's end (the 60-minute checkpoint's stops
+    12-25 m short); the near-end fields stay None then."""
+    sys.path.insert(0, str(BENCH))
+    import timeouts
+
+    speeds = [10.0, 10.0, 1.0, 0.5, 3.0, 1.0, 0.2, 0.1]
+    keys = ("route_completion", "route_remaining_m", "on_final_road", "lane", "long_on_lane", "lane_length",
+            "lidar_front_min_m", "lidar_min_m", "traffic_ahead_m", "traffic_nearest_m", "road_pixels_ahead",
+            "lat_on_final_lane", "arrive_lat_ok", "arrive_long_ok")
+    steps = [{"t": t, "speed_kmh": v, "throttle": 0.0, "dist_to_end_m": None, **{k: 0 for k in keys}}
+             for t, v in enumerate(speeds)]
+    steps[5]["route_remaining_m"] = 20.0
+    ep = {"route_length_m": 300.0, "distance_m": 280.0, "length": len(steps) - 1}
+    st = timeouts.end_stats(ep, steps)
+    assert st["stopped_anywhere"]["t"] == 5 and st["stopped_anywhere"]["route_remaining_m"] == 20.0
+    assert st["t_stopped_for_good"] is None and st["t_within_10m"] is None

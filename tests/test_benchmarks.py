@@ -138,3 +138,32 @@ def test_timeouts_end_stats_finds_a_stop_far_from_the_end():
     st = timeouts.end_stats(ep, steps)
     assert st["stopped_anywhere"]["t"] == 5 and st["stopped_anywhere"]["route_remaining_m"] == 20.0
     assert st["t_stopped_for_good"] is None and st["t_within_10m"] is None
+
+
+def test_critic_refit_updates_sac_and_leaves_the_world_model_alone(tmp_path):
+    """benchmarks/critic_refit.py refit: K SAC updates on rows built as in training, the world
+    model frozen (its parameters bit-identical), the critic and actor changed; one log row per
+    log_every updates."""
+    import torch
+    from fake_runs import make_untrained_run
+
+    sys.path.insert(0, str(BENCH))
+    import critic_refit
+
+    import dreamer_sac
+    from dreamer_sac.replay import SequenceReplay
+
+    run = dreamer_sac.load(make_untrained_run(tmp_path / "run"), device="cpu")
+    agent = run.agent
+    wm = agent.world_model
+    from helpers import random_sequence_batch
+
+    replay = SequenceReplay(200, wm.image_shape, wm.vector_dim, wm.action_dim, seed=0)
+    batch = random_sequence_batch(1, 200, wm.image_shape, wm.vector_dim, wm.action_dim, seed=0)
+    replay.add_batch(**{k: v[0].numpy() for k, v in batch.as_dict().items()})
+    wm_before = [p.detach().clone() for p in wm.parameters()]
+    critic_before = [p.detach().clone() for p in agent.sac.critic.parameters()]
+    log = critic_refit.refit(agent, replay, 4, log_every=2)
+    assert [r["update"] for r in log] == [2, 4]
+    assert all(torch.equal(a, b) for a, b in zip(wm_before, wm.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(critic_before, agent.sac.critic.parameters()))

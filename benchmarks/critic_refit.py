@@ -1,0 +1,111 @@
+"""Issue 12: is the stop before the destination a critic that is not trained enough?
+
+Loads a Dreamer-SAC checkpoint and its run's replay, freezes the world model, and runs K more SAC
+updates (critic, actor, alpha, Polyak; the rows of ``build_sac_rows``: the real transitions of a
+sampled B x T batch plus H-step imagined rollouts from its posterior states, exactly as training
+builds them), then evaluates the deterministic policy on test scenarios in this process. No new env
+step is collected: only the critic and actor see more updates on the data the run already has.
+
+    python benchmarks/critic_refit.py CKPT --run RUN_DIR --updates 2000 --episodes 50 --out OUT.json
+
+The JSON holds the evaluation before nothing (use the run's own evaluation of CKPT for K = 0), the
+end states per episode after the refit, and the logged SAC metrics every 250 updates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def refit(agent, replay, updates: int, log_every: int = 250):
+    import torch
+
+    from dreamer_sac.agents.dreamer_sac import build_sac_rows
+    from dreamer_sac.utils.precision import autocast
+
+    wm = agent.world_model
+    log = []
+    for i in range(1, updates + 1):
+        batch = replay.sample(agent.batch_size, agent.seq_len, agent.device)
+        with torch.no_grad(), autocast(wm.precision, wm.device):
+            post, _ = wm.observe(batch.image, batch.vector, batch.action, batch.is_first)
+        rows = build_sac_rows(agent, post, batch)
+        metrics = agent.sac.update(rows)
+        if i % log_every == 0 or i == updates:
+            log.append({"update": i, **{k: round(float(v), 4) for k, v in metrics.items()}})
+            print(f"update {i}: q_mean {metrics.get('q_mean', float('nan')):.2f}", flush=True)
+    return log
+
+
+def evaluate(run, episodes: int):
+    import dreamer_sac
+    from dreamer_sac.training.evaluation import end_state
+
+    env = dreamer_sac.make_env(run.config.env, scenarios="test")
+    policy = dreamer_sac.Policy(run.agent)
+    out = []
+    try:
+        for sc in range(episodes):
+            obs, info = env.reset(options={"scenario": sc})
+            policy.reset()
+            ret, n = 0.0, 0
+            while True:
+                obs, r, term, trunc, info = env.step(policy.act(obs))
+                ret, n = ret + float(r), n + 1
+                if term or trunc:
+                    break
+            out.append({"scenario": sc, "end": end_state({**info, "truncated": trunc}), "return": round(ret, 2),
+                        "length": n, "route_completion": round(float(info["route_completion"]), 4)})
+    finally:
+        env.close()
+    ends = [e["end"] for e in out]
+    return {"episodes": out, "return_mean": float(np.mean([e["return"] for e in out])),
+            "success_rate": ends.count("arrival") / len(out), "crash_rate": sum(e.startswith("crash") for e in ends) / len(out),
+            "time_out_rate": ends.count("time_out") / len(out),
+            "route_completion_mean": float(np.mean([e["route_completion"] for e in out]))}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoint")
+    p.add_argument("--run", type=Path, required=True, help="run directory whose replay the critic refits on")
+    p.add_argument("--updates", type=int, default=2000)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args(argv)
+    import torch
+
+    import dreamer_sac
+    from dreamer_sac.replay import SequenceReplay
+    from dreamer_sac.utils.atomic import atomic_write_json
+
+    torch.manual_seed(args.seed)
+    t0 = time.time()
+    run = dreamer_sac.load(args.checkpoint)
+    if getattr(run.agent, "algo", None) != "dreamer-sac":
+        raise SystemExit(f"{args.checkpoint}: a dreamer-sac checkpoint is needed")
+    # the whole replay of the run: meant for its last checkpoint (an earlier one would refit on rows
+    # collected after it)
+    replay = SequenceReplay.from_dir(args.run / "replay", seed=args.seed)
+    log = refit(run.agent, replay, args.updates)
+    t_fit = time.time() - t0
+    ev = evaluate(run, args.episodes)
+    out = {"checkpoint": args.checkpoint, "step": run.step, "updates": args.updates, "seed": args.seed,
+           "refit_seconds": round(t_fit, 1), "seconds": round(time.time() - t0, 1), "sac_log": log, "evaluation": ev}
+    atomic_write_json(args.out, out)
+    print(json.dumps({k: ev[k] for k in ev if k != "episodes"}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

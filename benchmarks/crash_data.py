@@ -31,21 +31,32 @@ VEHICLE_HIT_M = 6.0
 WINDOWS = ((0, 2500), (2500, 5000), (5000, 7500), (7500, 10000), (10000, 10 ** 9))
 
 
+def penalty_rows(r_term: np.ndarray, terminated: np.ndarray) -> np.ndarray:
+    """Rows whose transition ended the episode with a terminal penalty (crash or out of road)."""
+    return (r_term < 0) & (terminated > 0.5)
+
+
+def vehicle_crash_rows(vector: np.ndarray, r_term: np.ndarray, terminated: np.ndarray) -> np.ndarray:
+    """Penalty rows with a LiDAR hit within VEHICLE_HIT_M at that row: a vehicle crash (an
+    out-of-road ending has no such hit)."""
+    return penalty_rows(r_term, terminated) & (vector[:, :RAYS].min(1) * RANGE_M < VEHICLE_HIT_M)
+
+
 def replay_summary(run: Path) -> dict:
     files = sorted(glob.glob(str(run / "replay" / "chunk_*.npz")))
     if not files:
         raise SystemExit(f"{run}/replay holds no chunk_*.npz")
     cols = {k: np.concatenate([np.load(f)[k] for f in files]) for k in ("vector", "r_term", "terminated", "is_last")}
-    nearest = cols["vector"][:, :RAYS].min(1) * RANGE_M
     speed = cols["vector"][:, RAYS] * VMAX
-    term = np.where((cols["r_term"] < 0) & (cols["terminated"] > 0.5))[0]
+    term = np.where(penalty_rows(cols["r_term"], cols["terminated"]))[0]
+    vehicle = vehicle_crash_rows(cols["vector"], cols["r_term"], cols["terminated"])
     step = np.cumsum(cols["is_last"] < 0.5)  # env steps (transition rows) up to each row
     out = {"run": str(run), "rows": int(len(speed)), "windows": []}
     for lo, hi in WINDOWS:
         sel = term[(step[term] > lo) & (step[term] <= hi)]
         if not len(sel) and lo >= step[-1]:
             continue
-        veh = sel[nearest[sel] < VEHICLE_HIT_M]
+        veh = sel[vehicle[sel]]
         out["windows"].append({"env_steps": [lo, min(hi, int(step[-1]))], "penalty_rows": int(len(sel)),
                                "vehicle_crash_rows": int(len(veh)),
                                "speed_kmh_at_vehicle_crashes": [round(float(s), 1) for s in speed[veh]]})

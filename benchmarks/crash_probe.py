@@ -44,7 +44,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from crash_data import RANGE_M, RAYS, VEHICLE_HIT_M  # noqa: E402
+from crash_data import vehicle_crash_rows  # noqa: E402
 
 KEYS = ("image", "vector", "action", "r_term", "terminated", "is_first", "is_last")
 
@@ -59,8 +59,7 @@ def load_replay(run: Path) -> Dict[str, np.ndarray]:
 def labels(rep: Dict[str, np.ndarray], within: int = 3) -> Dict[str, np.ndarray]:
     """Per row: valid (a transition row), crash (vehicle crash at this transition), crash_within_k."""
     valid = rep["is_last"] < 0.5
-    near = rep["vector"][:, :RAYS].min(1) * RANGE_M < VEHICLE_HIT_M
-    crash = valid & (rep["terminated"] > 0.5) & (rep["r_term"] < 0) & near
+    crash = valid & vehicle_crash_rows(rep["vector"], rep["r_term"], rep["terminated"])
     episode = np.cumsum(rep["is_first"] > 0.5)
     soon = crash.copy()
     for k in range(1, within):  # row t is positive if row t+k (same episode) is a crash

@@ -3,13 +3,15 @@
 Loads a Dreamer-SAC checkpoint and its run's replay, freezes the world model, and runs K more SAC
 updates (critic, actor, alpha, Polyak; the rows of ``build_sac_rows``: the real transitions of a
 sampled B x T batch plus H-step imagined rollouts from its posterior states, exactly as training
-builds them), then evaluates the deterministic policy on test scenarios in this process. No new env
-step is collected: only the critic and actor see more updates on the data the run already has.
+builds them), then evaluates the deterministic policy on the test scenarios as ``dreamer-sac eval``
+does. No new env step is collected: only the critic and actor see more updates on the data the run
+already has.
 
     python benchmarks/critic_refit.py CKPT --run RUN_DIR --updates 2000 --episodes 50 --out OUT.json
 
-The JSON holds the evaluation before nothing (use the run's own evaluation of CKPT for K = 0), the
-end states per episode after the refit, and the logged SAC metrics every 250 updates.
+The JSON holds the evaluation after the refit (``dreamer-sac eval``'s: summary and per-episode end
+states; K = 0 reproduces the run's own evaluation of CKPT) and the logged SAC metrics every 250
+updates.
 """
 
 from __future__ import annotations
@@ -19,8 +21,6 @@ import json
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -46,34 +46,6 @@ def refit(agent, replay, updates: int, log_every: int = 250):
     return log
 
 
-def evaluate(run, episodes: int):
-    import dreamer_sac
-    from dreamer_sac.training.evaluation import end_state
-
-    env = dreamer_sac.make_env(run.config.env, scenarios="test")
-    policy = dreamer_sac.Policy(run.agent)
-    out = []
-    try:
-        for sc in range(episodes):
-            obs, info = env.reset(options={"scenario": sc})
-            policy.reset()
-            ret, n = 0.0, 0
-            while True:
-                obs, r, term, trunc, info = env.step(policy.act(obs))
-                ret, n = ret + float(r), n + 1
-                if term or trunc:
-                    break
-            out.append({"scenario": sc, "end": end_state({**info, "truncated": trunc}), "return": round(ret, 2),
-                        "length": n, "route_completion": round(float(info["route_completion"]), 4)})
-    finally:
-        env.close()
-    ends = [e["end"] for e in out]
-    return {"episodes": out, "return_mean": float(np.mean([e["return"] for e in out])),
-            "success_rate": ends.count("arrival") / len(out), "crash_rate": sum(e.startswith("crash") for e in ends) / len(out),
-            "time_out_rate": ends.count("time_out") / len(out),
-            "route_completion_mean": float(np.mean([e["route_completion"] for e in out]))}
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint")
@@ -87,7 +59,8 @@ def main(argv=None) -> int:
 
     import dreamer_sac
     from dreamer_sac.replay import SequenceReplay
-    from dreamer_sac.utils.atomic import atomic_write_json
+    from dreamer_sac.training.evaluation import evaluate, make_eval_task
+    from dreamer_sac.utils.atomic import atomic_write_json, json_safe
 
     torch.manual_seed(args.seed)
     t0 = time.time()
@@ -99,11 +72,13 @@ def main(argv=None) -> int:
     replay = SequenceReplay.from_dir(args.run / "replay", seed=args.seed)
     log = refit(run.agent, replay, args.updates)
     t_fit = time.time() - t0
-    ev = evaluate(run, args.episodes)
+    # the evaluation `dreamer-sac eval` and the learning benchmark run (a simulator worker)
+    ev = evaluate(run.agent, make_eval_task(run.config.env, scenarios="test"), episodes=args.episodes)
     out = {"checkpoint": args.checkpoint, "step": run.step, "updates": args.updates, "seed": args.seed,
-           "refit_seconds": round(t_fit, 1), "seconds": round(time.time() - t0, 1), "sac_log": log, "evaluation": ev}
+           "refit_seconds": round(t_fit, 1), "seconds": round(time.time() - t0, 1), "sac_log": log,
+           "evaluation": json_safe(ev)}
     atomic_write_json(args.out, out)
-    print(json.dumps({k: ev[k] for k in ev if k != "episodes"}))
+    print(json.dumps(json_safe(ev["summary"])))
     return 0
 
 

@@ -164,15 +164,13 @@ def end_stats(ep, steps):
     it stopped for good, the closest it got, what was around it."""
     near = [s for s in steps if s["dist_to_end_m"] is not None and s["dist_to_end_m"] < 10.0]
     t10 = near[0]["t"] if near else None
-    stop = None
-    for s in near:
-        if s["speed_kmh"] < STOPPED_KMH and all(x["speed_kmh"] < 2.0 for x in steps[s["t"]:]):
-            stop = s
-            break
-    # where it stopped for good anywhere on the route: the first decision after which it never
-    # went above 2 km/h again (it may be far from the final lane)
-    anywhere = next((s for i, s in enumerate(steps) if s["speed_kmh"] < STOPPED_KMH
-                     and all(x["speed_kmh"] < 2.0 for x in steps[i:])), None)
+
+    def stopped_for_good(s):  # stopped here and never above 2 km/h again (steps[t] is decision t)
+        return s["speed_kmh"] < STOPPED_KMH and all(x["speed_kmh"] < 2.0 for x in steps[s["t"]:])
+
+    stop = next((s for s in near if stopped_for_good(s)), None)
+    # where it stopped for good anywhere on the route (it may be far from the final lane)
+    anywhere = next((s for s in steps if stopped_for_good(s)), None)
     after = steps[t10:] if t10 is not None else []
     stall = steps[stop["t"] + 1:] if stop is not None else []  # the decisions after it stopped for good
     route = ep["route_length_m"]

@@ -61,12 +61,13 @@ def test_summarize_renders_the_committed_results():
         assert heading in text
 
 
-def test_crash_data_counts_vehicle_crash_rows_by_lidar_hit(tmp_path):
-    """benchmarks/crash_data.py replay: a terminal penalty row with a LiDAR hit within 6 m is a
-    vehicle crash, one without is a departure; hand-made replay of two episodes."""
+def two_episode_replay():
+    """Replay columns of two hand-made episodes: A = rows 0-2 + final row 3, a vehicle crash on
+    row 2 (terminal penalty, a LiDAR hit 3 m away); B = rows 4-6 + final row 7, off the road on
+    row 6 (terminal penalty, no hit); 40 km/h throughout."""
     import numpy as np
 
-    n = 8  # episode A: rows 0-2 + final row 3 (crash); episode B: rows 4-6 + final row 7 (off road)
+    n = 8
     vector = np.ones((n, 125), np.float32)
     vector[:, 120] = 0.5  # 40 km/h
     vector[2, 30] = 3.0 / 50.0  # a hit 3 m away on the crash row
@@ -74,11 +75,22 @@ def test_crash_data_counts_vehicle_crash_rows_by_lidar_hit(tmp_path):
     r_term[[2, 6]] = -40.0
     terminated = np.zeros(n, np.float32)
     terminated[[2, 6]] = 1.0
+    is_first = np.zeros(n, np.float32)
+    is_first[[0, 4]] = 1.0
     is_last = np.zeros(n, np.float32)
     is_last[[3, 7]] = 1.0
+    return {"vector": vector, "r_term": r_term, "terminated": terminated, "is_first": is_first, "is_last": is_last}
+
+
+def test_crash_data_counts_vehicle_crash_rows_by_lidar_hit(tmp_path):
+    """benchmarks/crash_data.py replay: a terminal penalty row with a LiDAR hit within 6 m is a
+    vehicle crash, one without is a departure; hand-made replay of two episodes."""
+    import numpy as np
+
+    rows = two_episode_replay()
+    n = len(rows["vector"])
     (tmp_path / "replay").mkdir()
-    np.savez(tmp_path / "replay" / "chunk_000000_x.npz", vector=vector, r_term=r_term, terminated=terminated,
-             is_last=is_last)
+    np.savez(tmp_path / "replay" / "chunk_000000_x.npz", **rows)
     out = subprocess.run([sys.executable, str(BENCH / "crash_data.py"), "replay", str(tmp_path)], cwd=ROOT,
                          check=True, capture_output=True, text=True, timeout=120).stdout
     d = json.loads(out)
@@ -97,19 +109,7 @@ def test_crash_probe_labels_and_auc_hand_computed():
     sys.path.insert(0, str(BENCH))
     import crash_probe
 
-    n = 8  # episode A: rows 0-2 + final row 3 (vehicle crash on row 2); B: rows 4-6 + final 7 (off road on 6)
-    vector = np.ones((n, 125), np.float32)
-    vector[2, 30] = 3.0 / 50.0
-    r_term = np.zeros(n, np.float32)
-    r_term[[2, 6]] = -40.0
-    terminated = np.zeros(n, np.float32)
-    terminated[[2, 6]] = 1.0
-    is_first = np.zeros(n, np.float32)
-    is_first[[0, 4]] = 1.0
-    is_last = np.zeros(n, np.float32)
-    is_last[[3, 7]] = 1.0
-    lab = crash_probe.labels({"vector": vector, "r_term": r_term, "terminated": terminated, "is_first": is_first,
-                              "is_last": is_last}, within=3)
+    lab = crash_probe.labels(two_episode_replay(), within=3)
     assert lab["valid"].tolist() == [1, 1, 1, 0, 1, 1, 1, 0]
     assert lab["crash"].tolist() == [0, 0, 1, 0, 0, 0, 0, 0]
     assert lab["crash_within_3"].tolist() == [1, 1, 1, 0, 0, 0, 0, 0]

@@ -8,6 +8,8 @@ does. No new env step is collected: only the critic and actor see more updates o
 already has.
 
     python benchmarks/critic_refit.py CKPT --run RUN_DIR --updates 2000 --episodes 50 --out OUT.json
+    # the same with a faster target critic (Polyak tau 0.02 instead of the run's sac.tau)
+    python benchmarks/critic_refit.py CKPT --run RUN_DIR --updates 2000 --tau 0.02 --out OUT.json
 
 The JSON holds the evaluation after the refit (``dreamer-sac eval``'s: summary and per-episode end
 states; K = 0 reproduces the run's own evaluation of CKPT) and the logged SAC metrics every 250
@@ -53,6 +55,8 @@ def main(argv=None) -> int:
     p.add_argument("--updates", type=int, default=2000)
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tau", type=float, default=None,
+                   help="Polyak rate of the target critic during the refit (default: the run's sac.tau)")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     import torch
@@ -70,11 +74,16 @@ def main(argv=None) -> int:
     # the whole replay of the run: meant for its last checkpoint (an earlier one would refit on rows
     # collected after it)
     replay = SequenceReplay.from_dir(args.run / "replay", seed=args.seed)
+    if args.tau is not None:
+        if not 0.0 < args.tau <= 1.0:
+            raise SystemExit(f"--tau {args.tau}: must be in (0, 1]")
+        run.agent.sac.cfg.tau = args.tau  # read by every polyak_update of the refit
+    tau = run.agent.sac.cfg.tau
     log = refit(run.agent, replay, args.updates)
     t_fit = time.time() - t0
     # the evaluation `dreamer-sac eval` and the learning benchmark run (a simulator worker)
     ev = evaluate(run.agent, make_eval_task(run.config.env, scenarios="test"), episodes=args.episodes)
-    out = {"checkpoint": args.checkpoint, "step": run.step, "updates": args.updates, "seed": args.seed,
+    out = {"checkpoint": args.checkpoint, "step": run.step, "updates": args.updates, "seed": args.seed, "tau": tau,
            "refit_seconds": round(t_fit, 1), "seconds": round(time.time() - t0, 1), "sac_log": log,
            "evaluation": json_safe(ev)}
     atomic_write_json(args.out, out)

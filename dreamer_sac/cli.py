@@ -74,6 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default=None, help="names the output files eval_<name>.json/.md/.gif "
                                                  "(default: the set, plus the overrides when there are any)")
     p.add_argument("--video", action="store_true", help="also write a GIF of the first episode")
+    p.add_argument("--stochastic", action="store_true",
+                   help="act with the sampled (exploring) policy instead of the deterministic one, for analysis; "
+                        "the output files get the suffix _stochastic")
     p.add_argument("--out", default=None, help="where to write eval JSON/markdown (default: the run directory)")
     p.add_argument("--device", default=None)
 

@@ -82,7 +82,10 @@ PRESETS: Dict[str, Dict[str, Any]] = {
         "ppo": {"units": 128, "rollout_steps": 1024},
         "train": {"total_steps": 20_000, "prefill": 1_000, "train_ratio": 0.25, "batch_size": 16, "seq_len": 16,
                   "eval_every": 5_000, "eval_episodes": 10, "final_eval_episodes": 50, "checkpoint_every": 2_500,
-                  "log_every": 250},
+                  "log_every": 250,
+                  # the update is ~85% of an env step here: stepping the simulator first and giving the
+                  # update both cores beats overlapping them (1.25x env steps/s; docs/performance.md)
+                  "overlap_env": False},
     },
     # Seconds; for tests and smoke runs. Not meant to learn.
     "debug": {

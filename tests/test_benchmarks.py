@@ -167,3 +167,23 @@ def test_critic_refit_updates_sac_and_leaves_the_world_model_alone(tmp_path):
     assert [r["update"] for r in log] == [2, 4]
     assert all(torch.equal(a, b) for a, b in zip(wm_before, wm.parameters()))
     assert any(not torch.equal(a, b) for a, b in zip(critic_before, agent.sac.critic.parameters()))
+
+
+def test_env_overlap_rate_counts_only_steps_past_prefill():
+    """benchmarks/env_overlap.py: the rate is (last step - first step >= prefill + 250) / their wall
+    time, hand-computed; prefill lines and eval lines do not count; the phase times are medians."""
+    sys.path.insert(0, str(BENCH))
+    import env_overlap
+
+    lines = [{"step": 500, "time": 0.0, "train/steps_per_s": 100.0, "train/time/act": 9.0},   # prefill
+             {"step": 1250, "time": 10.0, "train/steps_per_s": 10.0, "train/time/act": 0.004},
+             {"step": 1300, "time": 11.0, "eval/return_mean": 5.0},
+             {"step": 1500, "time": 35.0, "train/steps_per_s": 10.0, "train/time/act": 0.002},
+             {"step": 1750, "time": 60.0, "train/steps_per_s": 10.0, "train/time/act": 0.003}]
+    r = env_overlap.post_prefill_rate(lines, prefill=1000)
+    assert r["env_steps_per_s"] == (1750 - 1250) / (60.0 - 10.0) and r["lines"] == 3
+    assert r["time/act"] == 0.003
+    with pytest.raises(ValueError, match="run longer"):
+        env_overlap.post_prefill_rate(lines[:2], prefill=1000)
+    assert env_overlap.parse_side("serial:train.overlap_env=false,train.threads=2") == \
+        ("serial", ["train.overlap_env=false", "train.threads=2"])

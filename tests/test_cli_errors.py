@@ -234,3 +234,28 @@ def test_eval_with_overrides_records_the_task_and_keeps_stderr_clean(run_dir, tm
     for e in result["episodes"]:
         assert e["end"] in END_STATES and e["length"] <= 15 and "last_speed_kmh" in e and "route_completion" in e
     assert "map seeds 5000-5001" in path.with_suffix(".md").read_text()
+
+
+def test_eval_stochastic_samples_the_policy_and_names_its_files(run_dir, tmp_path, monkeypatch):
+    """``eval --stochastic`` hands explore=True to the evaluation and writes eval_<set>_stochastic.*,
+    so it never overwrites the deterministic evaluation; without it, explore=False."""
+    import dreamer_sac.commands.evaluate as evaluate_cmd
+
+    seen = []
+
+    def fake_evaluate(agent, task, episodes, video_path=None, timeout=120.0, worker_name="eval", explore=False):
+        seen.append((explore, worker_name))
+        stats = EpisodeStats()
+        stats.add(1.0, {"distance": 10.0, "speed_kmh": 12.5, "route_completion": 0.9, "truncated": True})
+        eps = [{**stats.summary(), **stats.end_state()}]
+        return {"task": task.describe(), "summary": summarize_episodes(eps), "episodes": eps, "seconds": 0.0}
+
+    monkeypatch.setattr(evaluate_cmd, "evaluate", fake_evaluate)
+    assert cli_main(["eval", str(run_dir), "--out", str(tmp_path / "s"), "--stochastic"]) == 0
+    assert cli_main(["eval", str(run_dir), "--out", str(tmp_path / "d")]) == 0
+    assert seen == [(True, "eval-test_stochastic"), (False, "eval-test")]
+    stoch = json.loads((tmp_path / "s" / "eval_test_stochastic.json").read_text())
+    det = json.loads((tmp_path / "d" / "eval_test.json").read_text())
+    assert stoch["policy"] == "stochastic" and det["policy"] == "deterministic"
+    assert "sampled policy" in (tmp_path / "s" / "eval_test_stochastic.md").read_text()
+    assert not (tmp_path / "s" / "eval_test.json").exists()

@@ -114,3 +114,68 @@ def test_scripted_prefill_needs_an_env_with_a_scripted_action(tmp_path):
             trainer.run()
     finally:
         trainer.close()
+
+
+def _order_of_step_and_update(tmp_path, overlap: bool):
+    """The order in which one trainer steps the simulator and updates, with an in-process env
+    standing in for the worker (async_env=true with overlap_env=``overlap``)."""
+    from dreamer_sac.envs.workers import LocalEnv
+
+    cfg = resolve("sac", "debug", ["env.kind=fake", "env.horizon=12", "train.threads=1", "train.precision=fp32",
+                                   "train.tensorboard=false", "train.total_steps=14", "train.prefill=10",
+                                   "train.final_eval_episodes=0", "train.checkpoint_every=0",
+                                   f"train.overlap_env={str(overlap).lower()}"])
+    events = []
+
+    class SpyEnv(LocalEnv):  # the worker's API; records what the trainer asks of it
+        def step_async(self, action):
+            events.append("step_async")
+            super().step_async(action)
+
+        def step_wait(self):
+            events.append("step_wait")
+            return super().step_wait()
+
+    trainer = build_trainer(cfg, make_agent(cfg, "cpu"), tmp_path, progress=False)
+    trainer._make_train_env = lambda: SpyEnv(trainer.make_env("train"))
+    learn = trainer._learn
+
+    def spy_learn(step, acc):
+        events.append("update" if step >= trainer.prefill else "no-update")
+        return learn(step, acc)
+
+    trainer._learn = spy_learn
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    return events[-3:], trainer.tcfg
+
+
+def test_overlap_env_decides_whether_the_update_runs_while_the_simulator_steps(tmp_path):
+    """overlap_env=true: step_async, update, step_wait (the simulator steps during the update; torch
+    leaves it a core). overlap_env=false: step_async, step_wait, update (the update gets all cores)."""
+    order, tcfg = _order_of_step_and_update(tmp_path / "overlap", True)
+    assert order == ["step_async", "update", "step_wait"] and tcfg.overlaps_env
+    order, tcfg = _order_of_step_and_update(tmp_path / "serial", False)
+    assert order == ["step_async", "step_wait", "update"] and not tcfg.overlaps_env
+
+
+def test_auto_threads_leave_the_simulator_a_core_only_when_it_overlaps(monkeypatch):
+    import os
+
+    from dreamer_sac.training.config import TrainConfig
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    assert TrainConfig(async_env=True, overlap_env=True).resolved_threads == 1
+    assert TrainConfig(async_env=True, overlap_env=False).resolved_threads == 2
+    assert TrainConfig(async_env=False, overlap_env=True).resolved_threads == 2
+    assert TrainConfig(async_env=True, overlap_env=True, threads=3).resolved_threads == 3
+    cpu = resolve("dreamer-sac", "cpu").train
+    assert cpu.async_env and not cpu.overlap_env and not cpu.overlaps_env  # worker kept, no overlap
+    assert resolve("dreamer-sac", "paper").train.overlaps_env
+    from dreamer_sac.presets import config_from_dict
+
+    old = resolve("dreamer-sac", "cpu").to_dict()
+    del old["train"]["overlap_env"]  # a run saved before the field existed overlapped
+    assert config_from_dict(old).train.overlaps_env

@@ -1,4 +1,5 @@
-"""``dreamer-sac eval``: the deterministic policy of a run or checkpoint on a chosen task."""
+"""``dreamer-sac eval``: the deterministic policy of a run or checkpoint on a chosen task
+(``--stochastic``: its sampled, exploring policy, for analysis)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from dreamer_sac.utils.rundir import RunDir
 
 def main(args) -> int:
     """``dreamer-sac eval RUN_OR_CHECKPOINT --scenarios {train,test,long} [--seeds A-B] [--map CC]
-    [--traffic-density D] [--set env.KEY=VALUE ...] [--episodes N] [--video] [--name NAME]``."""
+    [--traffic-density D] [--set env.KEY=VALUE ...] [--episodes N] [--video] [--name NAME] [--stochastic]``."""
     cfg, agent, step, run_dir = load_agent(args.path, device=args.device)
     task = make_eval_task(cfg.env, args.scenarios, seeds=args.seeds, map=args.map,
                           traffic_density=args.traffic_density, sets=args.set, name=args.name)
@@ -20,17 +21,20 @@ def main(args) -> int:
     # the simulator on 2 cores made acting several times slower)
     torch.set_num_threads(cfg.train.resolved_threads)
     out = RunDir(args.out if args.out else run_dir)
-    video = out.eval_video(task.label) if args.video else None
+    stochastic = bool(getattr(args, "stochastic", False))
+    label = f"{task.label}_stochastic" if stochastic else task.label
+    video = out.eval_video(label) if args.video else None
     res = evaluate(agent, task, args.episodes, video_path=video, timeout=cfg.train.env_timeout,
-                   worker_name=f"eval-{task.label}")
+                   worker_name=f"eval-{label}", explore=stochastic)
     summary = res["summary"]
     result = {"path": str(args.path), "algo": cfg.algo, "preset": cfg.preset, "seed": cfg.seed, "step": step,
-              "scenarios": task.label, "task": res["task"], "seconds": res["seconds"], "summary": summary,
+              "scenarios": task.label, "policy": "stochastic" if stochastic else "deterministic", "task": res["task"], "seconds": res["seconds"], "summary": summary,
               "episodes": res["episodes"]}
-    atomic_write_json(out.eval_json(task.label), json_safe(result))
-    md = markdown_table(summary, f"{cfg.algo} ({cfg.preset}, seed {cfg.seed}, step {step}) on `{task.label}`")
+    atomic_write_json(out.eval_json(label), json_safe(result))
+    policy = ", sampled policy" if stochastic else ""
+    md = markdown_table(summary, f"{cfg.algo} ({cfg.preset}, seed {cfg.seed}, step {step}{policy}) on `{task.label}`")
     md += "\n" + task.markdown()
-    atomic_write_text(out.eval_markdown(task.label), md)
+    atomic_write_text(out.eval_markdown(label), md)
     print(md)
-    print(f"wrote {out.eval_json(task.label)}")
+    print(f"wrote {out.eval_json(label)}")
     return 0

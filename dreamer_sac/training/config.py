@@ -34,14 +34,21 @@ class TrainConfig:
     checkpoint_every: int = field(default=5_000, metadata={"range": ">= 0", "help": "Env steps between checkpoints (0 = only at the end)."})
     keep_checkpoints: int = field(default=2, metadata={"range": ">= 1", "help": "Checkpoints kept on disk (oldest deleted)."})
     log_every: int = field(default=500, metadata={"range": ">= 0", "help": "Env steps between train/ metric lines."})
-    async_env: bool = field(default=True, metadata={"help": "Step the simulator in a worker process while the learner updates."})
+    async_env: bool = field(default=True, metadata={"help": "Run the training simulator in its own worker process (a hung or "
+                                                            "crashed simulator is restarted, see env_timeout); false = in this "
+                                                            "process (tests)."})
+    overlap_env: bool = field(default=True, metadata={
+        "help": "With async_env: the learner updates while the simulator steps (one-step replay lag; torch gets all "
+                "cores but one). false = the simulator steps first and the update then gets all cores: faster "
+                "where the update dominates and cores are few (2 cores: 1.25x more env steps per second, "
+                "docs/performance.md)."})
     env_timeout: float = field(default=120.0, metadata={"help": "Seconds before a silent simulator worker counts as hung and is restarted."})
     max_worker_restarts: int = field(default=20, metadata={"help": "Give up after this many simulator worker restarts."})
     nonfinite: str = field(default="stop", metadata={"help": "On a NaN/inf loss or gradient: save the last good state and stop, or skip the update.",
                                                      "choices": ["stop", "skip"]})
-    threads: int = field(default=0, metadata={"range": ">= 0", "help": "torch CPU threads; 0 = auto: one thread when the simulator runs in "
-                                                      "its own worker (async_env), else all cores. Two threads fighting "
-                                                      "the simulator for 2 cores made updates ~10x slower."})
+    threads: int = field(default=0, metadata={"range": ">= 0", "help": "torch CPU threads; 0 = auto: all cores but one when the simulator "
+                                                      "steps during the update (async_env and overlap_env), else all "
+                                                      "cores."})
     precision: str = field(default="auto", metadata={
         "help": "Compute precision: fp32, or bf16 mixed precision (torch.autocast) for the world model's networks "
                 "in training, acting and imagination (parameters, optimiser state, losses and distribution math "
@@ -58,7 +65,12 @@ class TrainConfig:
         if self.threads:
             return self.threads
         cores = os.cpu_count() or 1
-        return max(1, cores - 1) if self.async_env else cores
+        return max(1, cores - 1) if self.overlaps_env else cores
+
+    @property
+    def overlaps_env(self) -> bool:
+        """Whether the simulator steps while the learner updates (it then needs a core of its own)."""
+        return self.async_env and self.overlap_env
 
     @property
     def replay_rows(self) -> int:

@@ -5,11 +5,13 @@ Per env step (paper Algorithm 1, one iteration per step at ``train_ratio = 1``):
 
     obs_t --agent.act--> a_t --env.step_async--> [learner updates while the simulator steps]
           --env.step_wait--> (o_{t+1}, r_t parts, terminated, truncated)
+    (train.overlap_env=false: step_async, step_wait, then the update, which has all cores to itself)
           --> replay row t = (o_t, a_t, r_t, terminated_t, truncated_t, is_first_t, is_last=0)
     at episode end also the final row (o_L, 0, 0, ..., is_last=1)   (layout: dreamer_sac/data.py)
 
 The update that runs while the simulator steps sees the replay up to row t-1; that one-step lag is
-the price of overlapping simulation with learning (``train.async_env=false`` removes it).
+the price of overlapping simulation with learning; without overlap (``train.overlap_env=false`` or
+``train.async_env=false``) it is the same replay, as the row of step t is stored after its update.
 
 :func:`build_trainer` builds the parts from a whole :class:`~dreamer_sac.presets.Config` (the
 CLI, ``dreamer_sac.train`` and the tests call it); :class:`Trainer` itself only sees ``cfg.train``.
@@ -234,10 +236,13 @@ class Trainer:
         env = self._train_env
         try:
             env.step_async(action)
-            update_time = self._learn(self.counters["step"], self._acc)
+            if self.tcfg.overlaps_env:
+                update_time = self._learn(self.counters["step"], self._acc)
             t_env = time.perf_counter()
             next_obs, reward, terminated, truncated, info = env.step_wait()
             env_wait = time.perf_counter() - t_env
+            if not self.tcfg.overlaps_env:
+                update_time = self._learn(self.counters["step"], self._acc)
         except WorkerError as exc:
             self._restart_train_env(exc)
             obs, _ = self._train_env.reset(seed=self.seed + self.counters["step"])

@@ -87,6 +87,7 @@ POINT_KEYS = ("return_mean", "return_std", "success_rate", "crash_rate", "out_of
               "out_of_road_per_km", "avg_speed_kmh", "avg_distance_m", "route_completion_mean")
 MEAN_KEYS = ("return_mean", "success_rate", "route_completion_mean")
 STATE_FILE = "state.json"  # a checkpoint's JSON (dreamer_sac/training/checkpoint.py)
+EVAL_THREADS = 1  # torch threads per evaluation process (two run at once, each with a simulator worker)
 EVAL_LABEL = "test"  # `dreamer-sac eval CKPT --scenarios test --out DIR` writes DIR/eval_test.json
 
 
@@ -409,7 +410,10 @@ def evaluation_jobs(runs: Sequence[Run], max_evals: int, episodes: int) -> List[
     for run in runs:
         for ckpt in chosen_checkpoints(run.path, max_evals):
             if not eval_file(run.path, ckpt).exists():
+                # two evaluations run at once (evaluate): one torch thread each, so that they and their
+                # simulator workers do not oversubscribe the cores
                 jobs.append((cli("eval", str(ckpt), "--scenarios", EVAL_LABEL, "--episodes", str(episodes),
+                                 "--threads", str(EVAL_THREADS),
                                  "--out", str(eval_target(run.path, ckpt))), eval_target(run.path, ckpt)))
     return jobs
 

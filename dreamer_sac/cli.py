@@ -78,6 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="act with the sampled (exploring) policy instead of the deterministic one, for analysis; "
                         "the output files get the suffix _stochastic")
     p.add_argument("--out", default=None, help="where to write eval JSON/markdown (default: the run directory)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads for acting (default: the run's train.threads rule; give 1 when several "
+                        "evaluations share the cores)")
     p.add_argument("--device", default=None)
 
     p = sub.add_parser("imagine", help="GIF of real top-down frames above the world model's open-loop predictions")

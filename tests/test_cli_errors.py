@@ -259,3 +259,25 @@ def test_eval_stochastic_samples_the_policy_and_names_its_files(run_dir, tmp_pat
     assert stoch["policy"] == "stochastic" and det["policy"] == "deterministic"
     assert "sampled policy" in (tmp_path / "s" / "eval_test_stochastic.md").read_text()
     assert not (tmp_path / "s" / "eval_test.json").exists()
+
+
+def test_eval_threads_sets_torch_threads_and_rejects_zero(run_dir, tmp_path, monkeypatch, capsys, no_simulator):
+    import torch
+
+    import dreamer_sac.commands.evaluate as evaluate_cmd
+
+    def fake_evaluate(agent, task, episodes, **kwargs):
+        stats = EpisodeStats()
+        stats.add(1.0, {"distance": 10.0, "speed_kmh": 12.5, "route_completion": 0.9, "truncated": True})
+        eps = [{**stats.summary(), **stats.end_state()}]
+        return {"task": task.describe(), "summary": summarize_episodes(eps), "episodes": eps, "seconds": 0.0}
+
+    monkeypatch.setattr(evaluate_cmd, "evaluate", fake_evaluate)
+    before = torch.get_num_threads()
+    try:
+        assert cli_main(["eval", str(run_dir), "--out", str(tmp_path), "--threads", "1"]) == 0
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    capsys.readouterr()
+    _one_line_error(capsys, cli_main(["eval", str(run_dir), "--threads", "0"]), "--threads 0", "at least 1")

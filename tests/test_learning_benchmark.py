@@ -212,6 +212,7 @@ def test_evaluation_jobs_only_missing_spaced_checkpoints(tmp_path):
     assert [t for _, t in jobs] == [run.path / "evals" / sac0[i].name for i in (1, 4)]
     cmd = jobs[0][0]
     assert cmd[cmd.index("eval") + 1] == str(sac0[1]) and cmd[cmd.index("--episodes") + 1] == "50"
+    assert cmd[cmd.index("--threads") + 1] == "1"  # two evaluations at once: one torch thread each
 
 
 def test_evals_file_from_a_run_directory_then_the_directory_is_not_needed(tmp_path):

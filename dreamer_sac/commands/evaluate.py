@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import torch
 
+from dreamer_sac.config import ConfigError
 from dreamer_sac.training.evaluation import evaluate, make_eval_task, markdown_table
 from dreamer_sac.training.run import load_agent
 from dreamer_sac.utils.atomic import atomic_write_json, atomic_write_text, json_safe
@@ -14,12 +15,15 @@ from dreamer_sac.utils.rundir import RunDir
 def main(args) -> int:
     """``dreamer-sac eval RUN_OR_CHECKPOINT --scenarios {train,test,long} [--seeds A-B] [--map CC]
     [--traffic-density D] [--set env.KEY=VALUE ...] [--episodes N] [--video] [--name NAME] [--stochastic]``."""
+    threads = getattr(args, "threads", None)
+    if threads is not None and threads < 1:
+        raise ConfigError(f"--threads {threads}: must be at least 1")
     cfg, agent, step, run_dir = load_agent(args.path, device=args.device)
     task = make_eval_task(cfg.env, args.scenarios, seeds=args.seeds, map=args.map,
                           traffic_density=args.traffic_density, sets=args.set, name=args.name)
-    # the simulator runs in its own worker: torch threads must leave it a core (2 threads fighting
-    # the simulator on 2 cores made acting several times slower)
-    torch.set_num_threads(cfg.train.resolved_threads)
+    # the simulator runs in its own worker and steps between two actions, so acting may use the
+    # run's threads; evaluations side by side (benchmarks/learning.py runs two) pass --threads 1
+    torch.set_num_threads(threads or cfg.train.resolved_threads)
     out = RunDir(args.out if args.out else run_dir)
     stochastic = bool(getattr(args, "stochastic", False))
     label = f"{task.label}_stochastic" if stochastic else task.label

@@ -177,6 +177,24 @@ def _variant_compile_convnets(agent):
     agent.world_model.image_decoder.compile()
 
 
+def _variant_fp32_channel_norm(agent):
+    """The image nets' channel LayerNorms in float32 under bf16 autocast (input cast up, output cast
+    back to the input's dtype), against torch's bf16 layer_norm kernel (slower than float32 at 16-32
+    channels in a profile of the cpu sizes, docs/performance.md)."""
+    import torch
+    import torch.nn.functional as F
+
+    from dreamer_sac.world_model.networks import ChannelLayerNorm
+
+    def forward(self, x):
+        y = x.permute(0, 2, 3, 1)
+        with torch.autocast(device_type=y.device.type, enabled=False):
+            out = F.layer_norm(y.float(), self.norm.normalized_shape, self.norm.weight, self.norm.bias, self.norm.eps)
+        return out.to(x.dtype).permute(0, 3, 1, 2)
+
+    ChannelLayerNorm.forward = forward
+
+
 # ideas measured against the current code: each function changes a freshly built agent (--variant / --ab)
 VARIANTS = {
     "no_channels_last": lambda agent: _variant_channels_last(agent, False),  # NCHW inputs to the first convs
@@ -187,6 +205,7 @@ VARIANTS = {
     "cat_critic": _variant_cat_critic,  # critic on concat(feat, action) also in the actor loss (no column split)
     "compile_wm": _variant_compile,  # torch.compile of the world-model loss
     "compile_convnets": _variant_compile_convnets,  # torch.compile of the image encoder and decoder only
+    "fp32_channel_norm": _variant_fp32_channel_norm,  # channel LayerNorms of the image nets in float32 under bf16
 }
 
 

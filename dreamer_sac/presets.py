@@ -80,7 +80,9 @@ PRESETS: Dict[str, Dict[str, Any]] = {
         "sac": {"units": 128, "init_alpha": 0.1},
         "dreamerv3": {"units": 128},
         "ppo": {"units": 128, "rollout_steps": 1024},
-        "train": {"total_steps": 20_000, "prefill": 1_000, "train_ratio": 0.25, "batch_size": 16, "seq_len": 16,
+        # 40,000 env steps (the paper's budget) take about an hour here since the update has both
+        # cores (overlap_env below): `train --preset cpu --minutes 60` trains for the hour
+        "train": {"total_steps": 40_000, "prefill": 1_000, "train_ratio": 0.25, "batch_size": 16, "seq_len": 16,
                   "eval_every": 5_000, "eval_episodes": 10, "final_eval_episodes": 50, "checkpoint_every": 2_500,
                   "log_every": 250,
                   # the update is ~85% of an env step here: stepping the simulator first and giving the

@@ -111,7 +111,8 @@ def test_resolves_run_dir_checkpoint_dir_and_latest_file_and_prunes(tmp_path):
     assert latest_checkpoint(tmp_path).name == "ckpt_000000040"
     for p in (tmp_path, tmp_path / "latest", tmp_path / "ckpt_000000030"):
         n2, o2 = fresh()
-        assert load_checkpoint(p, {"net": n2}, {"opt": o2})["state"]["s"] == (30 if "30" in str(p) else 40)
+        # by the name only: the tmp path itself may hold "30" (pytest's 30th session dir: pytest-30)
+        assert load_checkpoint(p, {"net": n2}, {"opt": o2})["state"]["s"] == (30 if p.name == "ckpt_000000030" else 40)
     assert latest_checkpoint(tmp_path / "empty") is None
 
 

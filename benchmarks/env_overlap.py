@@ -90,6 +90,7 @@ def main(argv=None) -> int:
     sides = [parse_side(s) for s in args.sides]
 
     from dreamer_sac.utils.atomic import atomic_write_json
+    from dreamer_sac.utils.machine import machine_description
 
     runs: Dict[str, Dict[str, List[Dict[str, float]]]] = {a: {n: [] for n, _ in sides} for a in args.algos}
     with tempfile.TemporaryDirectory(prefix="env_overlap_") as tmp:
@@ -109,20 +110,11 @@ def main(argv=None) -> int:
     result = {"command": " ".join([Path(sys.argv[0]).name] + (argv if argv is not None else sys.argv[1:])),
               "minutes": args.minutes, "rounds": args.rounds, "seed": args.seed,
               "sides": {n: s for n, s in sides}, "summary": summary, "runs": runs,
-              "machine": _machine(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+              "machine": machine_description(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     if args.out:
         atomic_write_json(Path(args.out), result)
         print(f"wrote {args.out}")
     return 0
-
-
-def _machine() -> str:
-    import os
-    import platform
-
-    import torch
-
-    return f"{platform.machine()}, {os.cpu_count()} CPU cores, torch {torch.__version__}"
 
 
 if __name__ == "__main__":

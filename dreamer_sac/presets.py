@@ -86,7 +86,7 @@ PRESETS: Dict[str, Dict[str, Any]] = {
                   "eval_every": 5_000, "eval_episodes": 10, "final_eval_episodes": 50, "checkpoint_every": 2_500,
                   "log_every": 250,
                   # the update is ~85% of an env step here: stepping the simulator first and giving the
-                  # update both cores beats overlapping them (1.25x env steps/s; docs/performance.md)
+                  # update both cores beats overlapping them (1.2-1.4x env steps/s; docs/performance.md)
                   "overlap_env": False},
     },
     # Seconds; for tests and smoke runs. Not meant to learn.

@@ -32,8 +32,8 @@ def main(args) -> int:
                    worker_name=f"eval-{label}", explore=stochastic)
     summary = res["summary"]
     result = {"path": str(args.path), "algo": cfg.algo, "preset": cfg.preset, "seed": cfg.seed, "step": step,
-              "scenarios": task.label, "policy": "stochastic" if stochastic else "deterministic", "task": res["task"], "seconds": res["seconds"], "summary": summary,
-              "episodes": res["episodes"]}
+              "scenarios": task.label, "policy": "stochastic" if stochastic else "deterministic", "task": res["task"],
+              "seconds": res["seconds"], "summary": summary, "episodes": res["episodes"]}
     atomic_write_json(out.eval_json(label), json_safe(result))
     policy = ", sampled policy" if stochastic else ""
     md = markdown_table(summary, f"{cfg.algo} ({cfg.preset}, seed {cfg.seed}, step {step}{policy}) on `{task.label}`")

@@ -40,7 +40,7 @@ class TrainConfig:
     overlap_env: bool = field(default=True, metadata={
         "help": "With async_env: the learner updates while the simulator steps (one-step replay lag; torch gets all "
                 "cores but one). false = the simulator steps first and the update then gets all cores: faster "
-                "where the update dominates and cores are few (2 cores: 1.25x more env steps per second, "
+                "where the update dominates and cores are few (2 cores: 1.2-1.4x more env steps per second, "
                 "docs/performance.md)."})
     env_timeout: float = field(default=120.0, metadata={"help": "Seconds before a silent simulator worker counts as hung and is restarted."})
     max_worker_restarts: int = field(default=20, metadata={"help": "Give up after this many simulator worker restarts."})

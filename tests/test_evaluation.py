@@ -34,6 +34,17 @@ def test_table2_metrics_hand_computed():
     assert "| Collision (/km) | 1.00 |" in markdown_table(s, "t")
 
 
+def test_an_arrival_past_the_lane_end_is_no_out_of_road_event():
+    """MetaDrive's arrival band reaches 5 m past the final lane's end, where its out-of-road test is
+    true too (3 of 50 arrivals of a 60-minute checkpoint): the episode counts as an arrival only, as
+    in R_term (Eq. 5) and end_state; a collision on the arrival step still counts."""
+    arrived_off = _episode(100, 500, out=True, arrive=True)
+    assert arrived_off["success"] == 1.0 and arrived_off["out_of_road"] == 0.0
+    assert _episode(100, 500, crash=True, arrive=True)["crash"] == 1.0
+    s = summarize_episodes([arrived_off, _episode(100, 500, out=True)])  # 1 km, one real out-of-road
+    assert s["out_of_road_rate"] == 0.5 and s["out_of_road_per_km"] == pytest.approx(1.0)
+
+
 def test_single_episode_summary_fields():
     e = _episode(10, 40.0, crash=True, reward=2.0)
     assert e["return"] == 20.0 and e["length"] == 10 and e["crash"] == 1.0 and e["success"] == 0.0

@@ -43,13 +43,18 @@ class EpisodeStats:
     def summary(self, seconds_per_step: float = SECONDS_PER_DECISION) -> Dict[str, float]:
         info = self.info
         distance = float(info.get("distance", 0.0))
+        arrived = bool(info.get("arrive_dest", False))
         return {
             "return": self.ret,
             "length": float(self.length),
             **{k: v for k, v in self.parts.items()},
             "crash": float(bool(info.get("crash", False))),
-            "out_of_road": float(bool(info.get("out_of_road", False))),
-            "success": float(bool(info.get("arrive_dest", False))),
+            # MetaDrive's arrival band reaches 5 m past the end of the final lane, where its
+            # out-of-road test is true as well; R_term (Eq. 5) and end_state give the arrival
+            # precedence, so such an episode is an arrival and no out-of-road event (Table 2's
+            # out-of-road per km). A collision on the arrival step still counts as one.
+            "out_of_road": float(bool(info.get("out_of_road", False)) and not arrived),
+            "success": float(arrived),
             "distance_m": distance,
             "avg_speed_kmh": 3.6 * distance / max(self.length * seconds_per_step, 1e-9),
             "route_completion": float(info.get("route_completion", 0.0)),

@@ -10,6 +10,8 @@ already has.
     python benchmarks/critic_refit.py CKPT --run RUN_DIR --updates 2000 --episodes 50 --out OUT.json
     # the same with a faster target critic (Polyak tau 0.02 instead of the run's sac.tau)
     python benchmarks/critic_refit.py CKPT --run RUN_DIR --updates 2000 --tau 0.02 --out OUT.json
+    # the same with longer imagined rollouts (H = 15 instead of the run's dreamer_sac.horizon)
+    python benchmarks/critic_refit.py CKPT --run RUN_DIR --updates 2000 --horizon 15 --out OUT.json
 
 The JSON holds the evaluation after the refit (``dreamer-sac eval``'s: summary and per-episode end
 states; K = 0 reproduces the run's own evaluation of CKPT) and the logged SAC metrics every 250
@@ -48,6 +50,21 @@ def refit(agent, replay, updates: int, log_every: int = 250):
     return log
 
 
+def configure(agent, tau=None, horizon=None):
+    """The refit's changes to the run's settings: ``tau`` (Polyak rate of the target critic, read
+    by every polyak_update) and ``horizon`` (H of the imagined rows, read by build_sac_rows at every
+    update); None keeps the run's. Returns the (tau, horizon) in use."""
+    if tau is not None:
+        if not 0.0 < tau <= 1.0:
+            raise SystemExit(f"--tau {tau}: must be in (0, 1]")
+        agent.sac.cfg.tau = tau
+    if horizon is not None:
+        if not (isinstance(horizon, int) and horizon >= 1):
+            raise SystemExit(f"--horizon {horizon}: must be an integer >= 1")
+        agent.cfg.horizon = horizon
+    return agent.sac.cfg.tau, agent.cfg.horizon
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint")
@@ -57,6 +74,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--tau", type=float, default=None,
                    help="Polyak rate of the target critic during the refit (default: the run's sac.tau)")
+    p.add_argument("--horizon", type=int, default=None,
+                   help="imagination horizon H of the refit's rows (default: the run's dreamer_sac.horizon)")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     import torch
@@ -74,16 +93,13 @@ def main(argv=None) -> int:
     # the whole replay of the run: meant for its last checkpoint (an earlier one would refit on rows
     # collected after it)
     replay = SequenceReplay.from_dir(args.run / "replay", seed=args.seed)
-    if args.tau is not None:
-        if not 0.0 < args.tau <= 1.0:
-            raise SystemExit(f"--tau {args.tau}: must be in (0, 1]")
-        run.agent.sac.cfg.tau = args.tau  # read by every polyak_update of the refit
-    tau = run.agent.sac.cfg.tau
+    tau, horizon = configure(run.agent, tau=args.tau, horizon=args.horizon)
     log = refit(run.agent, replay, args.updates)
     t_fit = time.time() - t0
     # the evaluation `dreamer-sac eval` and the learning benchmark run (a simulator worker)
     ev = evaluate(run.agent, make_eval_task(run.config.env, scenarios="test"), episodes=args.episodes)
     out = {"checkpoint": args.checkpoint, "step": run.step, "updates": args.updates, "seed": args.seed, "tau": tau,
+           "horizon": horizon,
            "refit_seconds": round(t_fit, 1), "seconds": round(time.time() - t0, 1), "sac_log": log,
            "evaluation": json_safe(ev)}
     atomic_write_json(args.out, out)

@@ -167,6 +167,18 @@ def test_critic_refit_updates_sac_and_leaves_the_world_model_alone(tmp_path):
     assert [r["update"] for r in log] == [2, 4]
     assert all(torch.equal(a, b) for a, b in zip(wm_before, wm.parameters()))
     assert any(not torch.equal(a, b) for a, b in zip(critic_before, agent.sac.critic.parameters()))
+    # --horizon: the rows the refit builds then have (B * T - masked starts) * H imagined transitions
+    from dreamer_sac.agents.dreamer_sac import build_sac_rows
+
+    assert critic_refit.configure(agent, horizon=2) == (agent.sac.cfg.tau, 2)
+    sample = replay.sample(agent.batch_size, agent.seq_len, agent.device)
+    with torch.no_grad():
+        post, _ = wm.observe(sample.image, sample.vector, sample.action, sample.is_first)
+    rows = build_sac_rows(agent, post, sample)
+    assert rows.n_imagined == (agent.batch_size * agent.seq_len - rows.n_starts_masked) * 2
+    assert critic_refit.configure(agent, tau=0.02)[0] == 0.02
+    with pytest.raises(SystemExit, match="--horizon 0"):
+        critic_refit.configure(agent, horizon=0)
 
 
 def test_env_overlap_rate_counts_only_steps_past_prefill():

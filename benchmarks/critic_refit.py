@@ -53,15 +53,20 @@ def refit(agent, replay, updates: int, log_every: int = 250):
 def configure(agent, tau=None, horizon=None):
     """The refit's changes to the run's settings: ``tau`` (Polyak rate of the target critic, read
     by every polyak_update) and ``horizon`` (H of the imagined rows, read by build_sac_rows at every
-    update); None keeps the run's. Returns the (tau, horizon) in use."""
-    if tau is not None:
-        if not 0.0 < tau <= 1.0:
-            raise SystemExit(f"--tau {tau}: must be in (0, 1]")
-        agent.sac.cfg.tau = tau
-    if horizon is not None:
-        if not (isinstance(horizon, int) and horizon >= 1):
-            raise SystemExit(f"--horizon {horizon}: must be an integer >= 1")
-        agent.cfg.horizon = horizon
+    update); None keeps the run's. Each is checked by its config block's own validate; the horizon
+    must also be >= 1 here (a refit without imagined rows has no H to compare). Returns the (tau,
+    horizon) in use."""
+    from dreamer_sac.config import ConfigError
+
+    if horizon is not None and not (isinstance(horizon, int) and horizon >= 1):
+        raise SystemExit(f"--horizon {horizon}: must be an integer >= 1")
+    for flag, value, cfg, name in (("--tau", tau, agent.sac.cfg, "tau"), ("--horizon", horizon, agent.cfg, "horizon")):
+        if value is not None:
+            setattr(cfg, name, value)
+            try:
+                cfg.validate()
+            except ConfigError as exc:
+                raise SystemExit(f"{flag} {value}: {exc}") from None
     return agent.sac.cfg.tau, agent.cfg.horizon
 
 

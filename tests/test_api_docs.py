@@ -45,9 +45,10 @@ def _run_example(cwd: Path) -> subprocess.CompletedProcess:
 def test_api_example_runs(tmp_path):
     proc = _run_example(tmp_path)
     if proc.returncode < 0:
-        # Killed by a signal: CI saw one SIGSEGV (stop 21, after the training line; it passed in the CI runs
-        # before, and 0 of 12 reruns here reproduce it). A native crash of the simulator's Panda3D/Bullet is not a failure of the API,
-        # so it gets one retry; a Python error never does, and two crashes in a row fail with both stacks.
+        # Killed by a signal: CI saw one SIGSEGV (stop 21, after the training line; it passed in the
+        # CI runs before, and 0 of 12 reruns here reproduce it). A native crash of the simulator's
+        # Panda3D/Bullet is not a failure of the API, so it gets one retry; a Python error never
+        # does, and two crashes in a row fail with both stacks.
         first = f"first run killed by signal {-proc.returncode}:\n{proc.stdout[-2000:]}{proc.stderr[-4000:]}\n"
         warnings.warn(first)
         (tmp_path / "retry").mkdir()

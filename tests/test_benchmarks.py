@@ -177,6 +177,8 @@ def test_critic_refit_updates_sac_and_leaves_the_world_model_alone(tmp_path):
     rows = build_sac_rows(agent, post, sample)
     assert rows.n_imagined == (agent.batch_size * agent.seq_len - rows.n_starts_masked) * 2
     assert critic_refit.configure(agent, tau=0.02)[0] == 0.02
+    with pytest.raises(SystemExit, match=r"--tau 1.5: sac.tau=1.5"):
+        critic_refit.configure(agent, tau=1.5)
     with pytest.raises(SystemExit, match="--horizon 0"):
         critic_refit.configure(agent, horizon=0)
 

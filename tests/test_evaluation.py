@@ -36,7 +36,7 @@ def test_table2_metrics_hand_computed():
 
 def test_an_arrival_past_the_lane_end_is_no_out_of_road_event():
     """MetaDrive's arrival band reaches 5 m past the final lane's end, where its out-of-road test is
-    true too (3 of 50 arrivals of a 60-minute checkpoint): the episode counts as an arrival only, as
+    true too (3 of the 37 arrivals of a 60-minute checkpoint's 50 test episodes): the episode counts as an arrival only, as
     in R_term (Eq. 5) and end_state; a collision on the arrival step still counts."""
     arrived_off = _episode(100, 500, out=True, arrive=True)
     assert arrived_off["success"] == 1.0 and arrived_off["out_of_road"] == 0.0

@@ -12,6 +12,8 @@ already has.
     python benchmarks/critic_refit.py CKPT --run RUN_DIR --updates 2000 --tau 0.02 --out OUT.json
     # the same with longer imagined rollouts (H = 15 instead of the run's dreamer_sac.horizon)
     python benchmarks/critic_refit.py CKPT --run RUN_DIR --updates 2000 --horizon 15 --out OUT.json
+    # the same with 10-step returns on the real rows (dreamer_sac.real_nstep; the run's: 1, Eq. 18)
+    python benchmarks/critic_refit.py CKPT --run RUN_DIR --updates 2000 --real-nstep 10 --out OUT.json
 
 The JSON holds the evaluation after the refit (``dreamer-sac eval``'s: summary and per-episode end
 states; K = 0 reproduces the run's own evaluation of CKPT) and the logged SAC metrics every 250
@@ -50,24 +52,25 @@ def refit(agent, replay, updates: int, log_every: int = 250):
     return log
 
 
-def configure(agent, tau=None, horizon=None):
+def configure(agent, tau=None, horizon=None, real_nstep=None):
     """The refit's changes to the run's settings: ``tau`` (Polyak rate of the target critic, read
-    by every polyak_update) and ``horizon`` (H of the imagined rows, read by build_sac_rows at every
-    update); None keeps the run's. Each is checked by its config block's own validate; the horizon
-    must also be >= 1 here (a refit without imagined rows has no H to compare). Returns the (tau,
-    horizon) in use."""
+    by every polyak_update), ``horizon`` (H of the imagined rows) and ``real_nstep`` (steps of the
+    real rows' targets), both read by build_sac_rows at every update; None keeps the run's. Each is
+    checked by its config block's own validate; the horizon must also be >= 1 here (a refit without
+    imagined rows has no H to compare). Returns the (tau, horizon, real_nstep) in use."""
     from dreamer_sac.config import ConfigError
 
     if horizon is not None and not (isinstance(horizon, int) and horizon >= 1):
         raise SystemExit(f"--horizon {horizon}: must be an integer >= 1")
-    for flag, value, cfg, name in (("--tau", tau, agent.sac.cfg, "tau"), ("--horizon", horizon, agent.cfg, "horizon")):
+    for flag, value, cfg, name in (("--tau", tau, agent.sac.cfg, "tau"), ("--horizon", horizon, agent.cfg, "horizon"),
+                                   ("--real-nstep", real_nstep, agent.cfg, "real_nstep")):
         if value is not None:
             setattr(cfg, name, value)
             try:
                 cfg.validate()
             except ConfigError as exc:
                 raise SystemExit(f"{flag} {value}: {exc}") from None
-    return agent.sac.cfg.tau, agent.cfg.horizon
+    return agent.sac.cfg.tau, agent.cfg.horizon, agent.cfg.real_nstep
 
 
 def main(argv=None) -> int:
@@ -81,6 +84,8 @@ def main(argv=None) -> int:
                    help="Polyak rate of the target critic during the refit (default: the run's sac.tau)")
     p.add_argument("--horizon", type=int, default=None,
                    help="imagination horizon H of the refit's rows (default: the run's dreamer_sac.horizon)")
+    p.add_argument("--real-nstep", type=int, default=None,
+                   help="steps n of the real rows' targets during the refit (default: the run's dreamer_sac.real_nstep, 1)")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     import torch
@@ -98,13 +103,13 @@ def main(argv=None) -> int:
     # the whole replay of the run: meant for its last checkpoint (an earlier one would refit on rows
     # collected after it)
     replay = SequenceReplay.from_dir(args.run / "replay", seed=args.seed)
-    tau, horizon = configure(run.agent, tau=args.tau, horizon=args.horizon)
+    tau, horizon, real_nstep = configure(run.agent, tau=args.tau, horizon=args.horizon, real_nstep=args.real_nstep)
     log = refit(run.agent, replay, args.updates)
     t_fit = time.time() - t0
     # the evaluation `dreamer-sac eval` and the learning benchmark run (a simulator worker)
     ev = evaluate(run.agent, make_eval_task(run.config.env, scenarios="test"), episodes=args.episodes)
     out = {"checkpoint": args.checkpoint, "step": run.step, "updates": args.updates, "seed": args.seed, "tau": tau,
-           "horizon": horizon,
+           "horizon": horizon, "real_nstep": real_nstep,
            "refit_seconds": round(t_fit, 1), "seconds": round(time.time() - t0, 1), "sac_log": log,
            "evaluation": json_safe(ev)}
     atomic_write_json(args.out, out)

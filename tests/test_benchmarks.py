@@ -170,7 +170,7 @@ def test_critic_refit_updates_sac_and_leaves_the_world_model_alone(tmp_path):
     # --horizon: the rows the refit builds then have (B * T - masked starts) * H imagined transitions
     from dreamer_sac.agents.dreamer_sac import build_sac_rows
 
-    assert critic_refit.configure(agent, horizon=2) == (agent.sac.cfg.tau, 2)
+    assert critic_refit.configure(agent, horizon=2) == (agent.sac.cfg.tau, 2, 1)
     sample = replay.sample(agent.batch_size, agent.seq_len, agent.device)
     with torch.no_grad():
         post, _ = wm.observe(sample.image, sample.vector, sample.action, sample.is_first)
@@ -181,6 +181,9 @@ def test_critic_refit_updates_sac_and_leaves_the_world_model_alone(tmp_path):
         critic_refit.configure(agent, tau=1.5)
     with pytest.raises(SystemExit, match="--horizon 0"):
         critic_refit.configure(agent, horizon=0)
+    assert critic_refit.configure(agent, real_nstep=3)[2] == 3
+    with pytest.raises(SystemExit, match="--real-nstep 0: dreamer_sac.real_nstep=0"):
+        critic_refit.configure(agent, real_nstep=0)
 
 
 def test_env_overlap_rate_counts_only_steps_past_prefill():

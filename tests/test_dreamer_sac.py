@@ -73,6 +73,45 @@ def test_imagined_rows_count_and_real_targets(monkeypatch):
     torch.testing.assert_close(rows.critic_target[: rows.n_real], expected)
 
 
+@pytest.mark.parametrize("n", [2, 4])
+def test_real_nstep_targets_follow_the_stored_rows(monkeypatch, n):
+    """dreamer_sac.real_nstep = n: each real row's target against a loop over the stored rows, in
+    real_transitions' order; the imagined rows keep Eq. 19."""
+    agent = tiny_agent(horizon=2)
+    agent.cfg.real_nstep = n
+    batch = random_sequence_batch(B, T, IMAGE, 125, 2, seed=2)
+    post, _ = agent.world_model.observe(batch.image, batch.vector, batch.action, batch.is_first)
+    monkeypatch.setattr(agent.sac, "soft_value", lambda feat: torch.full(feat.shape[:-1], 2.0))
+    rows = build_sac_rows(agent, post, batch)
+    link = (batch.is_last[:, :-1] == 0) & (batch.is_first[:, 1:] == 0)
+    expected = []
+    for b in range(B):
+        for t in range(T - 1):
+            if not link[b, t]:
+                continue
+            y, disc, i = 0.0, 1.0, t
+            while i < T - 1 and link[b, i] and i - t < n:
+                y += disc * float(batch.reward[b, i])
+                disc *= 0.99 * float(batch.cont[b, i])
+                i += 1
+            expected.append(y + disc * 2.0)
+    assert rows.n_real == len(expected) == int(link.sum())
+    torch.testing.assert_close(rows.critic_target[: rows.n_real], torch.tensor(expected))
+    assert (batch.terminated[:, :-1][link] == 1).any(), "the helper batch must cut a return with a termination"
+    agent.cfg.real_nstep = 1
+    ref = build_sac_rows(agent, post, batch)
+    one = batch.reward[:, :-1][link] + 0.99 * batch.cont[:, :-1][link] * 2.0
+    torch.testing.assert_close(ref.critic_target[: ref.n_real], one)  # n = 1: Eq. 18
+
+
+def test_real_nstep_needs_real_rows():
+    from dreamer_sac.config import ConfigError
+    with pytest.raises(ConfigError, match="real_nstep=3 with dreamer_sac.use_real=False"):
+        DreamerSACConfig(horizon=5, use_real=False, real_nstep=3).validate()
+    with pytest.raises(ConfigError, match="real_nstep"):
+        DreamerSACConfig(real_nstep=0).validate()
+
+
 @pytest.mark.parametrize("horizon,use_real,n_real_zero,per_start", [(0, True, False, 0), (2, False, True, 2)])
 def test_horizon_zero_is_real_only_and_use_real_false_is_imagined_only(horizon, use_real, n_real_zero, per_start):
     agent = tiny_agent(horizon=horizon, use_real=use_real)

@@ -20,6 +20,7 @@ from dreamer_sac.agents.targets import (
     lambda_returns,
     linear_recurrence,
     one_step_target,
+    real_nstep_targets,
     rollout_weights,
 )
 
@@ -37,6 +38,46 @@ def test_one_step_target_eq18():
     torch.testing.assert_close(one_step_target(r, c, v, 0.9), torch.tensor([10.0, -40.0, -1.3]))
     with pytest.raises(AssertionError, match="must match"):
         one_step_target(r, c[:2], v, 0.9)
+
+
+# real n-step example (gamma = 0.5, n = 3), columns t = 0..4 of a T = 6 segment:
+#   row 0: one episode through the segment, V(s_{t+1}) = 10 20 30 40 50
+#   row 1: r = 1 -40 | 0 | -1 2 : a crash on column 1 (c = 0), row 2 its final observation (no link),
+#          a new episode from row 3 whose time-out leaves row 5 as the final observation (c = 1)
+RR = torch.tensor([[1.0, 2.0, 3.0, 4.0, 5.0], [1.0, -40.0, 0.0, -1.0, 2.0]])
+RC = torch.tensor([[1.0, 1.0, 1.0, 1.0, 1.0], [1.0, 0.0, 1.0, 1.0, 1.0]])
+RL = torch.tensor([[True] * 5, [True, True, False, True, True]])
+RV = torch.tensor([[10.0, 20.0, 30.0, 40.0, 50.0], [4.0, 99.0, 7.0, 6.0, 8.0]])
+
+
+def test_real_nstep_hand_computed():
+    # row 0: y_0 = 1 + .5*2 + .25*3 + .125*V(s_3)=30          = 6.5
+    #        y_1 = 2 + .5*3 + .25*4 + .125*40                 = 9.5
+    #        y_2 = 3 + .5*4 + .25*5 + .125*50                 = 12.5
+    #        y_3 = 4 + .5*5 + .25*V(s_5)=50   (segment ends)  = 19
+    #        y_4 = 5 + .5*50                                  = 30
+    # row 1: y_0 = 1 + .5*(-40) + .25*0*V(s_2)  (crash)        = -19
+    #        y_1 = -40                                        = -40
+    #        y_2 = no transition                              = 0
+    #        y_3 = -1 + .5*2 + .25*V(s_5)=8   (time-out)      = 2
+    #        y_4 = 2 + .5*8                                   = 6
+    y, steps = real_nstep_targets(RR, RC, RL, RV, 0.5, 3)
+    torch.testing.assert_close(y, torch.tensor([[6.5, 9.5, 12.5, 19.0, 30.0], [-19.0, -40.0, 0.0, 2.0, 6.0]]))
+    assert steps.tolist() == [[3, 3, 3, 2, 1], [2, 1, 0, 2, 1]]
+
+
+def test_real_nstep_with_n1_is_eq18_and_ignores_values_behind_a_termination():
+    y1, steps = real_nstep_targets(RR, RC, RL, RV, 0.5, 1)
+    torch.testing.assert_close(y1[RL], one_step_target(RR[RL], RC[RL], RV[RL], 0.5))
+    assert steps.tolist() == [[1] * 5, [1, 1, 0, 1, 1]]
+    bad = RV.clone()
+    bad[1, 1] = float("inf")  # V of the crash's final observation: multiplied by c = 0, never used
+    bad[1, 2] = float("nan")  # no transition on that column
+    torch.testing.assert_close(real_nstep_targets(RR, RC, RL, bad, 0.5, 3)[0], real_nstep_targets(RR, RC, RL, RV, 0.5, 3)[0])
+    # n past the segment: every return runs to the segment's end or to the episode's end
+    y9, steps9 = real_nstep_targets(RR, RC, RL, RV, 0.5, 9)
+    assert steps9.tolist() == [[5, 4, 3, 2, 1], [2, 1, 0, 2, 1]]
+    torch.testing.assert_close(y9[0, 0], torch.tensor(1 + .5 * 2 + .25 * 3 + .125 * 4 + .0625 * 5 + .03125 * 50))
 
 
 def test_nstep_hand_computed():

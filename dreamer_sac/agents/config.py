@@ -79,10 +79,20 @@ class DreamerSACConfig:
                           "real transitions with re-computed targets (paper: 1, Algorithm 1; > 1 is the "
                           "policy-update ratio of MBPO)."})
 
+    real_nstep: int = field(
+        default=1,
+        metadata={"range": ">= 1",
+                  "help": "Steps of the target on real transitions: 1 = Eq. 18 (paper); n > 1 = the uncorrected "
+                          "n-step return along the sampled replay segment, cut at episode ends and at the "
+                          "segment's end (not in paper; Rainbow/D4PG practice, issue 12)."})
+
     CONFIG_BLOCK = "dreamer_sac"  # the name check_fields gives the fields in its messages
 
     def validate(self) -> "DreamerSACConfig":
         check_fields(self)
         if self.horizon == 0 and not self.use_real:
             raise ConfigError("dreamer_sac.horizon=0 with dreamer_sac.use_real=False: leaves no data for SAC")
+        if self.real_nstep > 1 and not self.use_real:
+            raise ConfigError(f"dreamer_sac.real_nstep={self.real_nstep} with dreamer_sac.use_real=False: "
+                              "there are no real transitions to take n-step targets on")
         return self

@@ -9,8 +9,9 @@ One iteration (:meth:`DreamerSACAgent.update`):
    the paper is silent) -- stop gradient, and roll out H steps through the prior with the current
    actor, predicting reward (sum of the three heads, R_term decoded as the two-hot mixture's
    mean) and continue, batched over all starts at once;
-3. critic rows = real transitions (one-step target, Eq. 18) U imagined transitions (n-step target
-   to the end of the rollout, Eq. 19, or one-step for ablation A7);
+3. critic rows = real transitions (one-step target, Eq. 18, or with ``real_nstep=n`` the n-step
+   return along the segment; not in the paper) U imagined transitions (n-step target to the end of
+   the rollout, Eq. 19, or one-step for ablation A7);
 4. actor and alpha losses on the states of both sources; Polyak update of the target critics.
    Every row weighs 1 (the paper); ``imagined_weighting='reach'`` weighs imagined row k by
    prod_{j<k} c_j in the critic, actor and alpha losses;
@@ -27,6 +28,14 @@ Time alignment of the rows used for real transitions (see dreamer_sac/data.py)::
     reward   r_t = R_eff+R_lane+R_term of row t
     cont     c_t = 1 - terminated_t (a truncation keeps c_t = 1 and bootstraps from s_{t+1})
     used if  is_last[t] == 0 and t + 1 < T
+
+With ``real_nstep = n > 1`` the target of row t follows the stored rows for m steps::
+
+    row      t        t+1        ...   t+m-1        t+m
+    reward   r_t      r_{t+1}    ...   r_{t+m-1}
+    target   y_t = sum_{i<m} g^i (prod_{j<i} c_{t+j}) r_{t+i} + g^m (prod_{j<m} c_{t+j}) V(s_{t+m})
+             m = min(n, linked rows from t): it stops at an episode's final observation (row L,
+             bootstrapped there on a time-out, zeroed by c = 0 on a termination) and at row T-1
 
 Imagined rollout of length H from start s_0 = sg(posterior(b, t))::
 
@@ -48,7 +57,7 @@ import torch
 from dreamer_sac.agents.config import DreamerSACConfig, SACConfig
 from dreamer_sac.agents.sac import SAC, SACRows  # SACRows: re-exported (it lived here)
 from dreamer_sac.agents.targets import (imagined_nstep_targets, imagined_onestep_targets, one_step_target,
-                                        rollout_weights)
+                                        real_nstep_targets, rollout_weights)
 from dreamer_sac.agents.world_model_agent import WorldModelAgent
 from dreamer_sac.data import SequenceBatch, start_mask
 from dreamer_sac.utils import timing
@@ -83,6 +92,20 @@ def real_transitions(feat: torch.Tensor, batch: SequenceBatch) -> RealTransition
     return RealTransitions(state=s, action=a, reward=r, cont=c, next_state=s_next)
 
 
+def real_nstep_rows(feat: torch.Tensor, batch: SequenceBatch, sac: SAC, gamma: float, n: int) -> torch.Tensor:
+    """``targets.real_nstep_targets`` for the rows ``real_transitions`` picks, in its order (N,).
+
+    The soft value is evaluated at every row 1..T-1 (B*(T-1) states, about as many as Eq. 18's
+    next states), so that a return cut short by the segment or an episode end can bootstrap there."""
+    B, T, F = feat.shape
+    links = (batch.valid[:, :-1] > 0.5) & (batch.is_first[:, 1:] < 0.5)
+    links = links.to(feat.device)
+    next_v = sac.soft_value(feat[:, 1:].reshape(B * (T - 1), F)).reshape(B, T - 1)
+    y, _ = real_nstep_targets(batch.reward[:, :-1].to(feat.device), batch.cont[:, :-1].to(feat.device), links,
+                              next_v, gamma, n)
+    return y[links]
+
+
 def build_sac_rows(agent: "DreamerSACAgent", posterior, batch: SequenceBatch) -> SACRows:
     """Steps 2-3 of the iteration: the critic targets and the actor states of both sources."""
     world_model, sac, cfg = agent.world_model, agent.sac, agent.cfg
@@ -95,7 +118,10 @@ def build_sac_rows(agent: "DreamerSACAgent", posterior, batch: SequenceBatch) ->
     if cfg.use_real:
         with timing.phase("real_targets"):
             real = real_transitions(feat, batch)
-            y = one_step_target(real.reward, real.cont, sac.soft_value(real.next_state), gamma)  # Eq. 18
+            if cfg.real_nstep == 1:
+                y = one_step_target(real.reward, real.cont, sac.soft_value(real.next_state), gamma)  # Eq. 18
+            else:
+                y = real_nstep_rows(feat, batch, sac, gamma, cfg.real_nstep)
         parts_feat.append(real.state)
         parts_action.append(real.action)
         parts_target.append(y)

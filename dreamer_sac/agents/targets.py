@@ -28,6 +28,7 @@ Tensor = torch.Tensor
 __all__ = [
     "linear_recurrence",
     "one_step_target",
+    "real_nstep_targets",
     "imagined_nstep_targets",
     "imagined_onestep_targets",
     "rollout_weights",
@@ -107,6 +108,59 @@ def one_step_target(reward: Tensor, cont: Tensor, next_soft_value: Tensor, gamma
         f"reward {tuple(reward.shape)}, cont {tuple(cont.shape)}, next_soft_value {tuple(next_soft_value.shape)} must match"
     )
     return reward + gamma * cont * next_soft_value
+
+
+def real_nstep_targets(rewards: Tensor, conts: Tensor, links: Tensor, next_soft_values: Tensor, gamma: float,
+                       n: int) -> Tuple[Tensor, Tensor]:
+    """n-step soft targets on the real transitions of a (B, T) replay segment (not in the paper,
+    whose real rows use Eq. 18; ``n = 1`` is exactly Eq. 18).
+
+    Column ``t`` (rows 0..T-2 of the segment) holds the stored transition
+    ``(s_t, a_t, r_t, c_t, s_{t+1})`` where ``links[:, t]`` is set (``real_transitions``: row t is not
+    a final observation and row t+1 does not start a new episode). From row t the return follows
+    the stored transitions for ``m_t`` steps, ``m_t = min(n, consecutive links from t)``::
+
+        y_t = sum_{i<m} gamma^i (prod_{j<i} c_{t+j}) r_{t+i} + gamma^m (prod_{j<m} c_{t+j}) V(s_{t+m})
+
+    so the sum stops at the end of the segment and at the final observation of an episode: a
+    time-out (c = 1) bootstraps from that final observation, a termination (c = 0) zeroes the rest.
+    The actions a_{t+1..t+m-1} are the behaviour policy's and the entropy bonus of the intermediate
+    steps is left out (uncorrected n-step returns as in Rainbow and D4PG); the bootstrap keeps the
+    soft value ``V(s) = min_i Qbar_i(s, a') - alpha log pi(a'|s)``.
+
+    Args:
+        rewards, conts, links: (B, L) with L = T - 1 columns, one per row that may carry a transition.
+        next_soft_values: (B, L), ``V(s_{t+1})`` in column t.
+        n: steps, >= 1.
+    Returns:
+        ``(targets, steps)``, both (B, L): the targets (0 where there is no transition) and ``m_t``.
+    """
+    assert rewards.dim() == 2 and rewards.shape == conts.shape == links.shape == next_soft_values.shape, (
+        f"rewards {tuple(rewards.shape)}, conts {tuple(conts.shape)}, links {tuple(links.shape)}, "
+        f"next_soft_values {tuple(next_soft_values.shape)} must be one (B, T-1) shape")
+    assert isinstance(n, int) and n >= 1, f"n must be an integer >= 1, got {n!r}"
+    B, L = rewards.shape
+    links = links > 0.5 if links.dtype != torch.bool else links
+
+    def pad(x: Tensor, value) -> Tensor:  # n - 1 columns past the segment, where no link exists
+        return torch.cat([x, x.new_full((B, n - 1), value)], dim=1) if n > 1 else x
+
+    r, c, k = pad(rewards, 0.0), pad(conts, 0.0), pad(links, False)
+    acc = torch.zeros_like(rewards)
+    disc = torch.ones_like(rewards)  # gamma^i prod_{j<i} c_{t+j}
+    steps = torch.zeros_like(rewards, dtype=torch.long)
+    alive = links
+    for i in range(n):  # over the n offsets, never over samples
+        step = alive & k[:, i: i + L]
+        acc = acc + torch.where(step, disc * r[:, i: i + L], torch.zeros_like(acc))
+        disc = torch.where(step, disc * gamma * c[:, i: i + L], disc)
+        steps = steps + step.long()
+        alive = step
+    col = (torch.arange(L, device=rewards.device) + steps - 1).clamp(0, L - 1)  # V(s_{t+m}) is column t+m-1
+    boot = next_soft_values.gather(1, col)
+    # a zero discount (termination inside the window) ignores the bootstrap whatever it holds
+    y = acc + torch.where(disc != 0, disc * boot, torch.zeros_like(boot))
+    return torch.where(links, y, torch.zeros_like(y)), steps
 
 
 def imagined_nstep_targets(rewards: Tensor, conts: Tensor, soft_values: Tensor, gamma: float) -> Tensor:

@@ -7,6 +7,10 @@ checkpoints on the 50 test scenarios right after its training (before the next o
     python benchmarks/learning.py --minutes 60 --seeds 0 1 2 --algos dreamer-sac sac --max-runs 2 \\
         --out benchmarks/results/learning_cpu/final --summary benchmarks/results/learning_cpu/summary.json
 
+    # a new Dreamer-SAC against the SAC runs of the measurement above (SAC's code unchanged)
+    python benchmarks/learning.py --minutes 60 --seeds 0 1 2 --algos dreamer-sac sac --max-runs 1 \
+        --reference sac=benchmarks/results/learning_cpu/final --out benchmarks/results/learning_cpu/final_<commit>
+
     python benchmarks/learning.py --minutes 40 --parallel  # the old single-seed runs, both algorithms at once
 
 Runs: ``OUT/<algo>_s<seed>/`` with ``--seeds``; without it one run per algorithm in ``OUT/<algo>/``
@@ -102,6 +106,7 @@ class Run:
     seed: int
     path: Path
     legacy: bool = False  # OUT/<algo> without --seed (the config's seed 0): the layout before --seeds
+    reference: bool = False  # --reference: read from another measurement's files, never trained or evaluated here
 
     @property
     def name(self) -> str:
@@ -122,11 +127,39 @@ class Run:
         return self.path.parent / f"train_{self.name}.log"
 
 
-def plan_runs(out: Path, algos: Sequence[str], seeds: Optional[Sequence[int]] = None) -> List[Run]:
-    """The runs in training order: seed by seed, the algorithms of one seed side by side."""
+def plan_runs(out: Path, algos: Sequence[str], seeds: Optional[Sequence[int]] = None,
+              reference: Optional[Dict[str, Path]] = None) -> List[Run]:
+    """The runs in training order: seed by seed, the algorithms of one seed side by side. The runs of
+    an algorithm in ``reference`` (``{algo: DIR}``) are DIR's, with the same names."""
+    reference = reference or {}
+
+    def where(a: str) -> Path:
+        return Path(reference[a]) if a in reference else out
+
     if seeds is None:
-        return [Run(a, 0, out / a, legacy=True) for a in algos]
-    return [Run(a, int(s), out / f"{a}_s{int(s)}") for s in seeds for a in algos]
+        return [Run(a, 0, where(a) / a, legacy=True, reference=a in reference) for a in algos]
+    return [Run(a, int(s), where(a) / f"{a}_s{int(s)}", reference=a in reference) for s in seeds for a in algos]
+
+
+def parse_reference(specs: Sequence[str], algos: Sequence[str], out: Path) -> Dict[str, Path]:
+    """``["sac=DIR", ...]`` -> ``{"sac": Path(DIR)}``: the algorithm must be one of ``algos``, DIR an
+    existing folder other than ``out``, each algorithm named once."""
+    ref: Dict[str, Path] = {}
+    for spec in specs:
+        algo, sep, folder = spec.partition("=")
+        if not sep or not folder:
+            raise SystemExit(f"--reference {spec!r}: expected ALGO=DIR, e.g. sac=benchmarks/results/learning_cpu/final")
+        if algo not in algos:
+            raise SystemExit(f"--reference {spec!r}: {algo!r} is not one of --algos {' '.join(algos)}")
+        if algo in ref:
+            raise SystemExit(f"--reference {spec!r}: {algo} is named twice")
+        path = Path(folder)
+        if not path.is_dir():
+            raise SystemExit(f"--reference {spec!r}: {folder} is not a folder")
+        if path.resolve() == out.resolve():
+            raise SystemExit(f"--reference {spec!r}: {folder} is --out itself")
+        ref[algo] = path
+    return ref
 
 
 def _finished_why(reason, counters: dict) -> str:
@@ -192,10 +225,15 @@ def training_plan(runs: Sequence[Run], max_runs: Optional[int] = None) -> List[T
     """``(run, action, why)`` per run: ``skip`` (finished and evaluated, by its files), ``evaluate``
     (its directory finished training, its evaluation is missing or incomplete), ``restart`` (cut off:
     trained again from scratch with --overwrite), ``train`` (not started: no directory), ``later``
-    (beyond ``max_runs`` trainings this time)."""
+    (beyond ``max_runs`` trainings this time), ``missing`` (a ``--reference`` run that is not
+    finished in its folder: it stays out of the summaries' means)."""
     plan, n = [], 0
     for run in runs:
         finished, files_why = files_state(run)
+        if run.reference:  # another measurement's run: used as it is, never trained or evaluated here
+            plan.append((run, "skip", f"reference in {run.path.parent}: {files_why}") if finished else
+                        (run, "missing", f"reference in {run.path.parent}: {files_why}"))
+            continue
         if finished:
             plan.append((run, "skip", files_why))
             continue
@@ -598,6 +636,9 @@ def summary_markdown(result: dict) -> str:
              f"the last checkpoint of each run (at its wall budget) gives its numbers; minutes to {THRESHOLD:g}: training wall "
              f"time of the first evaluated checkpoint reaching it (at most {result['max_evals']} evenly spaced checkpoints "
              f"evaluated per run). Evaluation is not counted in the wall time.", ""]
+    for algo, folder in (result.get("reference") or {}).items():
+        lines += [f"The {algo} runs are read from `{folder}` (another measurement's files; not trained or evaluated "
+                  "here): their commit column says which code trained them.", ""]
     missing, n_runs = result.get("missing") or {}, result.get("runs")
     if missing:
         lines += [f"**Partial: {n_runs - len(missing) if n_runs is not None else '?'} of "
@@ -779,6 +820,9 @@ def main(argv=None) -> None:
     p.add_argument("--max-evals", type=int, default=4, help="evaluate at most this many checkpoints per run "
                    "(evenly spaced, the last one always included)")
     p.add_argument("--summary", default=None, help="also write summary.json here")
+    p.add_argument("--reference", action="append", default=[], metavar="ALGO=DIR",
+                   help="take ALGO's runs from DIR (another measurement's committed files, e.g. a baseline "
+                        "whose code did not change), never training or evaluating them here")
     args = p.parse_args(argv)
     if args.skip_train and args.train_only:
         raise SystemExit("--skip-train and --train-only together do nothing")
@@ -786,7 +830,8 @@ def main(argv=None) -> None:
         raise SystemExit(f"--seeds {args.seeds}: a seed twice")
     algo_sets = parse_algo_sets(args.set_algo, args.algos)
     out = Path(args.out)
-    runs = plan_runs(out, args.algos, args.seeds)
+    reference = parse_reference(args.reference, args.algos, out)
+    runs = plan_runs(out, args.algos, args.seeds, reference)
     if args.dry_run:
         _print_plan(args, runs)
         return
@@ -815,6 +860,7 @@ def write_summaries(args, out: Path, runs: List[Run], algo_sets: Dict[str, List[
     per-run files of ``runs`` (whatever exists so far)."""
     result = {"minutes": args.minutes, "preset": "cpu", "episodes": args.episodes, "max_evals": args.max_evals,
               "seeds": args.seeds, "sets": args.set, "algo_sets": algo_sets, "parallel": args.parallel,
+              "reference": {a: str(d) for a, d in parse_reference(args.reference, args.algos, out).items()},
               "machine": _machine(), "written": _now(), "code": git_commit(ROOT, exclude if exclude else out),
               **collect(runs)}
     write_results(result, out, Path(args.summary) if args.summary else None)
@@ -841,7 +887,7 @@ def run_and_summarise(args, out: Path, runs: List[Run], plan, algo_sets: Dict[st
           after=None if args.train_only else evaluate_and_summarise, exclude=exclude)
     if args.train_only:
         for run, action, why in training_plan(runs):
-            status = why if action in ("skip", "evaluate") else f"to train ({why})"
+            status = why if action in ("skip", "evaluate", "missing") else f"to train ({why})"
             print(f"[learning] {run.name}: {status}", flush=True)
         return
     write_summaries(args, out, runs, algo_sets, exclude)

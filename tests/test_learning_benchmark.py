@@ -424,3 +424,46 @@ def test_one_invocation_per_output_folder(tmp_path):
         learning.take_lock(tmp_path)  # this process holds it and is alive
     lock.write_text("999999999 2026-01-01T00:00:00Z\n")  # a lock left by a process that is gone
     assert learning.take_lock(tmp_path) == lock and lock.read_text().split()[0] == str(os.getpid())
+
+
+def test_reference_runs_are_read_from_their_folder_and_never_trained(tmp_path, monkeypatch):
+    """--reference sac=DIR: a new Dreamer-SAC measurement against the SAC runs of an earlier one.
+    The SAC runs are DIR's (skip when finished there, missing when not; neither trains nor counts
+    against --max-runs), the summaries and the difference of the means include them."""
+    ref = committed(tmp_path)  # dreamer-sac 0-2 and sac 0-1 finished, sac 2 not trained
+    new = tmp_path / "final_new"
+    new.mkdir()
+    runs = learning.plan_runs(new, ALGOS, [0, 1, 2], learning.parse_reference([f"sac={ref}"], ALGOS, new))
+    assert [r.path for r in runs if r.reference] == [ref / "sac_s0", ref / "sac_s1", ref / "sac_s2"]
+    assert [r.path for r in runs if not r.reference] == [new / "dreamer-sac_s0", new / "dreamer-sac_s1", new / "dreamer-sac_s2"]
+    plan = {r.name: (a, why) for r, a, why in learning.training_plan(runs, max_runs=1)}
+    assert plan["sac_s0"] == ("skip", f"reference in {ref}: finished (minutes: 9100 env steps in 60.0 min; "
+                                      "4 checkpoints evaluated)")
+    assert plan["sac_s2"] == ("missing", f"reference in {ref}: no sac_s2.evals.json")
+    assert [plan[f"dreamer-sac_s{s}"][0] for s in range(3)] == ["train", "later", "later"]
+    # the whole CLI: only the new Dreamer-SAC runs train; the summary names the reference folder
+    machine = FakeMachine(monkeypatch, new)
+    machine.runs = runs
+    learning.main(["--minutes", "60", "--seeds", "0", "1", "2", "--algos", *ALGOS, "--out", str(new),
+                   "--reference", f"sac={ref}", "--max-runs", "1"])
+    assert [e for e in machine.events if e[0] in ("train", "eval")] == [
+        ("train", "dreamer-sac_s0"), ("eval", "dreamer-sac_s0", 1000), ("eval", "dreamer-sac_s0", 3000)]
+    assert not (ref / "sac_s2").exists() and not (new / "sac_s0").exists()
+    doc = json.loads((new / "learning.json").read_text())
+    assert doc["reference"] == {"sac": str(ref)}
+    # dreamer-sac seed 0 here (300 at its last checkpoint) against the reference's sac seed 0 (120)
+    d = doc["differences"]["dreamer-sac - sac"]["return_mean"]
+    assert d["seeds"] == ["0"] and d["mean"] == pytest.approx(300.0 - 120.0)
+    md = (new / "summary.md").read_text()
+    assert f"The sac runs are read from `{ref}`" in md and "sac_s2 (not trained yet)" in md
+
+
+def test_reference_flag_errors(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    for spec, message in (("sac", "expected ALGO=DIR"), (f"ppo={tmp_path}", "'ppo' is not one of --algos"),
+                          (f"sac={tmp_path / 'nope'}", "is not a folder"), (f"sac={out}", "is --out itself")):
+        with pytest.raises(SystemExit, match=message):
+            learning.parse_reference([spec], ALGOS, out)
+    with pytest.raises(SystemExit, match="sac is named twice"):
+        learning.parse_reference([f"sac={tmp_path}", f"sac={tmp_path}"], ALGOS, out)

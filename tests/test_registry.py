@@ -109,13 +109,13 @@ def test_a_toy_algorithm_trains_checkpoints_and_evaluates_through_the_cli(toy, t
     assert result["algo"] == TOY and result["summary"]["episodes"] == 1
 
 
-def test_the_cpu_presets_real_nstep_and_tau_are_dreamer_sacs_alone():
-    """Issue 12: the cpu preset gives Dreamer-SAC 10-step real targets and tau 0.05; the model-free
-    SAC baseline and the paper preset keep the paper's 1-step targets and tau 0.005."""
-    cpu = resolve("dreamer-sac", "cpu")
-    assert (cpu.dreamer_sac.real_nstep, cpu.sac.tau) == (10, 0.05)
-    for algo, preset in (("sac", "cpu"), ("dreamer-sac", "paper"), ("dreamer-sac", "debug")):
-        cfg = resolve(algo, preset)
-        assert (cfg.dreamer_sac.real_nstep, cfg.sac.tau) == (1, 0.005), (algo, preset)
-    # --set still wins over the per-algorithm block
-    assert resolve("dreamer-sac", "cpu", ["sac.tau=0.005", "dreamer_sac.real_nstep=1"]).sac.tau == 0.005
+def test_every_preset_keeps_the_papers_real_targets_and_tau():
+    """Issue 12: 10-step real targets with tau 0.05 for Dreamer-SAC's cpu preset were measured and
+    reverted (60 minutes, seed 0: 98.4 against 284.5); every preset keeps Eq. 18 and tau 0.005."""
+    for algo in ("dreamer-sac", "sac"):
+        for preset in ("cpu", "paper", "debug"):
+            cfg = resolve(algo, preset)
+            assert (cfg.dreamer_sac.real_nstep, cfg.sac.tau) == (1, 0.005), (algo, preset)
+    # the switch is one --set away
+    cfg = resolve("dreamer-sac", "cpu", ["sac.tau=0.05", "dreamer_sac.real_nstep=10"])
+    assert (cfg.dreamer_sac.real_nstep, cfg.sac.tau) == (10, 0.05)

@@ -102,13 +102,11 @@ def _ppo(cfg, device, shape):
     return PPOAgent(cfg.world_model, cfg.ppo, device=device, **shape)
 
 
-# cpu: the stop before the destination (issue 12) is a value the critic learned elsewhere and keeps
-# at a state the policy stays in; ~10k updates of a 60-minute run move it too little with the
-# paper's 1-step real targets and tau 0.005. 10-step real targets with tau 0.05 turned a stopping
-# seed's 0% arrivals into 78% in a critic refit (benchmarks/results/learning_cpu/README.md)
+# The cpu preset keeps the paper's 1-step real targets and tau 0.005 for Dreamer-SAC too: 10-step real
+# targets with tau 0.05 fixed a stopping checkpoint in a critic refit but, trained with from the
+# start, gave 98.4 (2% arrivals) at 60 minutes against 284.5 (benchmarks/results/learning_cpu/README.md)
 register(AlgoSpec("dreamer-sac", _dreamer_sac, "SAC on world-model latents, real + imagined (the paper's method)",
-                  world_model=True,
-                  presets={"cpu": {"dreamer_sac": {"real_nstep": 10}, "sac": {"tau": 0.05}}}))
+                  world_model=True))
 register(AlgoSpec("dreamerv3", _dreamerv3, "DreamerV3 actor-critic on the same world model", world_model=True))
 register(AlgoSpec("sac", _sac, "model-free SAC on the same encoder",
                   presets={"cpu": {"train": {"train_ratio": 0.25}, "sac_baseline": {"batch_size": 128}}}))

@@ -860,7 +860,7 @@ def write_summaries(args, out: Path, runs: List[Run], algo_sets: Dict[str, List[
     per-run files of ``runs`` (whatever exists so far)."""
     result = {"minutes": args.minutes, "preset": "cpu", "episodes": args.episodes, "max_evals": args.max_evals,
               "seeds": args.seeds, "sets": args.set, "algo_sets": algo_sets, "parallel": args.parallel,
-              "reference": {a: str(d) for a, d in parse_reference(args.reference, args.algos, out).items()},
+              "reference": {r.algo: str(r.path.parent) for r in runs if r.reference},
               "machine": _machine(), "written": _now(), "code": git_commit(ROOT, exclude if exclude else out),
               **collect(runs)}
     write_results(result, out, Path(args.summary) if args.summary else None)

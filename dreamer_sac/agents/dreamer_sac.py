@@ -77,13 +77,17 @@ class RealTransitions:
     next_state: torch.Tensor
 
 
-def real_transitions(feat: torch.Tensor, batch: SequenceBatch) -> RealTransitions:
-    """Rows t = 0..T-2 with a transition: (s_t, a_t, r_t, c_t, s_{t+1}), each flattened to (N, .).
+def transition_links(batch: SequenceBatch, device) -> torch.Tensor:
+    """(B, T-1) bool: row t carries a real transition to row t+1. Row t counts when it is not a
+    final-observation row and row t+1 does not start a new episode (the latter only happens after
+    an episode was cut off, e.g. by a dead simulator)."""
+    return ((batch.valid[:, :-1] > 0.5) & (batch.is_first[:, 1:] < 0.5)).to(device)
 
-    Row t counts when it is not a final-observation row and row t+1 does not start a new episode
-    (the latter only happens after an episode was cut off, e.g. by a dead simulator)."""
-    valid = (batch.valid[:, :-1] > 0.5) & (batch.is_first[:, 1:] < 0.5)
-    valid = valid.to(feat.device)
+
+def real_transitions(feat: torch.Tensor, batch: SequenceBatch) -> RealTransitions:
+    """Rows t = 0..T-2 with a transition (``transition_links``): (s_t, a_t, r_t, c_t, s_{t+1}), each
+    flattened to (N, .)."""
+    valid = transition_links(batch, feat.device)
     s = feat[:, :-1][valid]
     s_next = feat[:, 1:][valid]
     a = batch.action[:, :-1].to(feat.device)[valid]
@@ -98,8 +102,7 @@ def real_nstep_rows(feat: torch.Tensor, batch: SequenceBatch, sac: SAC, gamma: f
     The soft value is evaluated at every row 1..T-1 (B*(T-1) states, about as many as Eq. 18's
     next states), so that a return cut short by the segment or an episode end can bootstrap there."""
     B, T, F = feat.shape
-    links = (batch.valid[:, :-1] > 0.5) & (batch.is_first[:, 1:] < 0.5)
-    links = links.to(feat.device)
+    links = transition_links(batch, feat.device)
     next_v = sac.soft_value(feat[:, 1:].reshape(B * (T - 1), F)).reshape(B, T - 1)
     y, _ = real_nstep_targets(batch.reward[:, :-1].to(feat.device), batch.cont[:, :-1].to(feat.device), links,
                               next_v, gamma, n)

@@ -195,6 +195,30 @@ def _variant_fp32_channel_norm(agent):
     ChannelLayerNorm.forward = forward
 
 
+def _variant_compiled_channel_norm(agent):
+    """The image nets' channel LayerNorms as one torch.compile'd kernel per shape while training
+    (float32 statistics and gamma/beta gradients, bf16 in and out under autocast); eager without grad."""
+    import torch
+    import torch.nn.functional as F
+
+    from dreamer_sac.world_model.networks import ChannelLayerNorm
+
+    def ln(x, w, b, eps: float):
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            y = F.layer_norm(x.permute(0, 2, 3, 1).float(), (x.shape[1],), w, b, eps)
+        return y.to(x.dtype).permute(0, 3, 1, 2)
+
+    compiled = torch.compile(ln, dynamic=False)
+    eager = ChannelLayerNorm.forward
+
+    def forward(self, x):
+        if torch.is_grad_enabled() and x.requires_grad or torch.is_grad_enabled() and self.norm.weight.requires_grad:
+            return compiled(x, self.norm.weight, self.norm.bias, self.norm.eps)
+        return eager(self, x)
+
+    ChannelLayerNorm.forward = forward
+
+
 # ideas measured against the current code: each function changes a freshly built agent (--variant / --ab)
 VARIANTS = {
     "no_channels_last": lambda agent: _variant_channels_last(agent, False),  # NCHW inputs to the first convs
@@ -205,7 +229,8 @@ VARIANTS = {
     "cat_critic": _variant_cat_critic,  # critic on concat(feat, action) also in the actor loss (no column split)
     "compile_wm": _variant_compile,  # torch.compile of the world-model loss
     "compile_convnets": _variant_compile_convnets,  # torch.compile of the image encoder and decoder only
-    "fp32_channel_norm": _variant_fp32_channel_norm,  # channel LayerNorms of the image nets in float32 under bf16
+    "fp32_channel_norm": _variant_fp32_channel_norm,
+    "compiled_channel_norm": _variant_compiled_channel_norm,  # channel LayerNorms compiled (training only)  # channel LayerNorms of the image nets in float32 under bf16
 }
 
 

@@ -54,6 +54,9 @@ class Config:
                 raise
             except (ValueError, TypeError) as exc:  # blocks raise ValueError naming their field
                 raise ConfigError(f"{name}: {exc}") from None
+        from dreamer_sac.training.schedule import check_schedule
+
+        check_schedule(self, registry.get(self.algo).live_keys)
         return self
 
     def to_dict(self) -> Dict[str, Any]:

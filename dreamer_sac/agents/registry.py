@@ -31,6 +31,8 @@ class AlgoSpec:
     presets: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     world_model: bool = False  # has a world model: `dreamer-sac imagine` and the bias analysis apply
     compare: bool = True  # a method of the compare grid (Fig. 3, Table 2)
+    # config keys the agent reads afresh at every update, so train.schedule may change them mid-run
+    live_keys: Tuple[str, ...] = ()
 
 
 _REGISTRY: Dict[str, AlgoSpec] = {}
@@ -106,7 +108,7 @@ def _ppo(cfg, device, shape):
 # targets with tau 0.05 fixed a stopping checkpoint in a critic refit but, trained with from the
 # start, gave 98.4 (2% arrivals) at 60 minutes against 284.5 (benchmarks/results/learning_cpu/README.md)
 register(AlgoSpec("dreamer-sac", _dreamer_sac, "SAC on world-model latents, real + imagined (the paper's method)",
-                  world_model=True))
+                  world_model=True, live_keys=("dreamer_sac.real_nstep", "dreamer_sac.horizon", "sac.tau")))
 register(AlgoSpec("dreamerv3", _dreamerv3, "DreamerV3 actor-critic on the same world model", world_model=True))
 register(AlgoSpec("sac", _sac, "model-free SAC on the same encoder",
                   presets={"cpu": {"train": {"train_ratio": 0.25}, "sac_baseline": {"batch_size": 128}}}))

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import List, Optional
 
 
 @dataclass
@@ -57,6 +57,10 @@ class TrainConfig:
         "choices": ["auto", "fp32", "bf16"]})
     deterministic: bool = field(default=False, metadata={"help": "torch.use_deterministic_algorithms (CUDA: slower; see docs/reliability.md)."})
     tensorboard: bool = field(default=True, metadata={"help": "Also write TensorBoard event files."})
+    schedule: List[str] = field(default_factory=list, metadata={
+        "help": "Config changes during the run: entries STEP:KEY=VALUE (e.g. 30000:sac.tau=0.05) set KEY for the "
+                "updates from env step STEP on; only the keys the algorithm reads at every update "
+                "(dreamer_sac/training/schedule.py; not in the paper)."})
 
     @property
     def resolved_threads(self) -> int:
@@ -83,6 +87,9 @@ class TrainConfig:
     def validate(self) -> None:
         from dreamer_sac.config import ConfigError, check_fields
 
+        from dreamer_sac.training.schedule import parse_schedule
+
+        parse_schedule(self.schedule)  # the form of each entry; the keys are checked by Config.validate
         check_fields(self)  # choices and ranges of the fields' metadata (seq_len >= 2: a real transition needs two rows)
         if self.replay_capacity is not None and self.replay_capacity < self.seq_len * 2:
             raise ConfigError(f"train.replay_capacity={self.replay_capacity}: must hold at least 2 segments")

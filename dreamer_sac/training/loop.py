@@ -40,6 +40,7 @@ from dreamer_sac.training.config import TrainConfig
 from dreamer_sac.training.evaluation import EpisodeStats, evaluate_policy, summarize_episodes
 from dreamer_sac.utils.guards import NonFiniteError
 from dreamer_sac.training.logger import Logger
+from dreamer_sac.training.schedule import ConfigSchedule, ScheduleEntry
 from dreamer_sac.utils.atomic import atomic_write_json, json_safe
 from dreamer_sac.utils import timing
 from dreamer_sac.utils.rundir import RunDir
@@ -136,7 +137,8 @@ class Trainer:
 
     def __init__(self, agent: Agent, replay: SequenceReplay, make_env: MakeEnv, logger: Logger, tcfg: TrainConfig,
                  *, run_dir, seed: int = 0, config: Optional[Mapping[str, Any]] = None, progress: bool = True,
-                 minutes: Optional[float] = None, resume: Optional[ResumeState] = None):
+                 minutes: Optional[float] = None, resume: Optional[ResumeState] = None,
+                 schedule: Optional[ConfigSchedule] = None):
         self.agent, self.replay, self.make_env, self.logger, self.tcfg = agent, replay, make_env, logger, tcfg
         self.run_dir = Path(run_dir)
         self.files = RunDir(run_dir)
@@ -158,6 +160,9 @@ class Trainer:
         self._train_env = None
         self._pbar = None
         self._acc = _MeanAccumulator()
+        self.schedule = schedule
+        if schedule is not None:
+            schedule.on_change = self._schedule_changed
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> Dict[str, Any]:
@@ -298,6 +303,11 @@ class Trainer:
         if self.tcfg.checkpoint_every and self.counters["step"] % self.tcfg.checkpoint_every == 0:
             self._checkpoint()
 
+    def _schedule_changed(self, entry: ScheduleEntry, value: Any) -> None:
+        print(f"[dreamer-sac] train.schedule: from env step {self.counters['step']}: {entry.key}={value!r}", flush=True)
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            self.logger.log(self.counters["step"], {f"schedule/{entry.key}": float(value)}, "train")
+
     def _finish(self, stop_reason: str) -> Dict[str, Any]:
         """The last checkpoint, the final evaluation, the summary file."""
         tcfg, counters = self.tcfg, self.counters
@@ -313,6 +323,9 @@ class Trainer:
                   "machine": machine_description(), "algo": self.config.get("algo"),
                   "preset": self.config.get("preset"), "seed": self.seed,
                   "precision": getattr(self.agent, "precision", "fp32"), "precision_requested": tcfg.precision}
+        if self.schedule is not None and (self.schedule.applied or self.schedule.pending):
+            result["schedule"] = {"applied": [{"step": s, "entry": e} for s, e in self.schedule.applied],
+                                  "pending": [str(e) for e in self.schedule.pending]}
         atomic_write_json(self.files.summary, json_safe(result))
         return result
 
@@ -398,6 +411,8 @@ class Trainer:
         """Run the training iterations due at this env step (``train_ratio`` per step after prefill)."""
         t0 = time.perf_counter()
         tcfg, counters = self.tcfg, self.counters
+        if self.schedule is not None:
+            self.schedule.advance(step)  # train.schedule: changes due from this env step on
         if self.agent.on_policy:
             if self.agent.ready():
                 acc.add(self._guarded_update())
@@ -449,4 +464,5 @@ def build_trainer(cfg, agent: Agent, run_dir, progress: bool = True, minutes: Op
     state = restore_training(run_dir, agent, replay) if resume else None
     logger = Logger(run_dir, use_tensorboard=tcfg.tensorboard, resume_step=None if state is None else state.step)
     return Trainer(agent, replay, functools.partial(EnvFactory, env_cfg), logger, tcfg, run_dir=run_dir,
-                   seed=cfg.seed, config=cfg.to_dict(), progress=progress, minutes=minutes, resume=state)
+                   seed=cfg.seed, config=cfg.to_dict(), progress=progress, minutes=minutes, resume=state,
+                   schedule=ConfigSchedule(cfg) if cfg.train.schedule else None)

@@ -195,28 +195,15 @@ def _variant_fp32_channel_norm(agent):
     ChannelLayerNorm.forward = forward
 
 
-def _variant_compiled_channel_norm(agent):
-    """The image nets' channel LayerNorms as one torch.compile'd kernel per shape while training
-    (float32 statistics and gamma/beta gradients, bf16 in and out under autocast); eager without grad."""
-    import torch
-    import torch.nn.functional as F
+def _variant_norm_options(agent, **kw):
+    """world_model.norm_precision / compile_channel_norm on a built agent (networks.set_norm_options):
+    fp32=False is torch's bf16 layer_norm (the code before 2026-12-17), compiled=True the compiled channel norms."""
+    from dreamer_sac.world_model.networks import ChannelLayerNorm, LayerNorm, set_norm_options
 
-    from dreamer_sac.world_model.networks import ChannelLayerNorm
-
-    def ln(x, w, b, eps: float):
-        with torch.autocast(device_type=x.device.type, enabled=False):
-            y = F.layer_norm(x.permute(0, 2, 3, 1).float(), (x.shape[1],), w, b, eps)
-        return y.to(x.dtype).permute(0, 3, 1, 2)
-
-    compiled = torch.compile(ln, dynamic=False)
-    eager = ChannelLayerNorm.forward
-
-    def forward(self, x):
-        if torch.is_grad_enabled() and x.requires_grad or torch.is_grad_enabled() and self.norm.weight.requires_grad:
-            return compiled(x, self.norm.weight, self.norm.bias, self.norm.eps)
-        return eager(self, x)
-
-    ChannelLayerNorm.forward = forward
+    wm = agent.world_model
+    fp32 = kw.get("fp32", all(m.fp32 for m in wm.modules() if isinstance(m, LayerNorm)))
+    compiled = kw.get("compiled", any(m.compiled for m in wm.modules() if isinstance(m, ChannelLayerNorm)))
+    set_norm_options(wm, fp32=fp32, compiled=compiled)
 
 
 # ideas measured against the current code: each function changes a freshly built agent (--variant / --ab)
@@ -230,7 +217,8 @@ VARIANTS = {
     "compile_wm": _variant_compile,  # torch.compile of the world-model loss
     "compile_convnets": _variant_compile_convnets,  # torch.compile of the image encoder and decoder only
     "fp32_channel_norm": _variant_fp32_channel_norm,
-    "compiled_channel_norm": _variant_compiled_channel_norm,  # channel LayerNorms compiled (training only)  # channel LayerNorms of the image nets in float32 under bf16
+    "norm_autocast": lambda agent: _variant_norm_options(agent, fp32=False),  # torch's bf16 layer_norm (before 2026-12-17)
+    "compiled_channel_norm": lambda agent: _variant_norm_options(agent, compiled=True),  # compiled channel norms  # channel LayerNorms of the image nets in float32 under bf16
 }
 
 

@@ -141,6 +141,7 @@ LEGACY_DEFAULTS: Dict[str, Any] = {
     "world_model.twohot_decode": "symexp_mean",  # issue 12: two-hot decode/encode pair
     "dreamer_sac.mask_terminal_starts": False,  # issue 12: rollouts from terminal observations
     "sac_baseline.target_encoder": False,  # issue 12: no target encoder (its checkpoints lack one)
+    "world_model.norm_precision": "autocast",  # issue 15: LayerNorms in torch's bf16 kernel before 2026-12-17
 }
 
 

@@ -234,3 +234,148 @@ def test_checkpoint_is_float32_and_loads_in_either_precision(tmp_path, save_in, 
     assert dst.precision == load_in
     _, metrics = dst.world_model.train_step(batch)  # the optimiser state continues in the other precision
     assert np.isfinite(metrics["total_loss"])
+
+
+# ------------------------------------------------------------------ LayerNorm numerics under bf16
+def _ln_case(rows: int, channels: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    x = (torch.randn(rows, channels, generator=g) * 2 + 0.5).to(torch.bfloat16)
+    w = torch.randn(channels, generator=g) * 0.3 + 1
+    b = torch.randn(channels, generator=g) * 0.1
+    dy = torch.randn(rows, channels, generator=g).to(torch.bfloat16)
+    return x, w, b, dy
+
+
+def _ln_grads(norm, x, dy):
+    """Gradients of sum(dy * norm(x)) for x, the weight and the bias, under bf16 autocast."""
+    xg = x.clone().requires_grad_()
+    norm.zero_grad()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = norm(xg)
+    y.backward(dy)
+    return y, xg.grad, norm.weight.grad.clone(), norm.bias.grad.clone()
+
+
+def _rel(a, ref):
+    return float((a.double() - ref).abs().max() / ref.abs().max())
+
+
+def test_layer_norm_weight_and_bias_gradients_are_float32_accurate_under_bf16():
+    """65,536 rows x 16 channels (a channel LayerNorm of 64 images at 32 x 32): against float64 on
+    the same bf16 inputs the weight and bias gradients are float32-accurate (torch's bf16 kernel,
+    norm_precision='autocast', sums them in bf16: ~20-30% error here on torch 2.13)."""
+    from dreamer_sac.world_model.networks import LayerNorm
+
+    x, w, b, dy = _ln_case(65_536, 16)
+    ref = torch.nn.LayerNorm(16).double()
+    with torch.no_grad():
+        ref.weight.copy_(w)
+        ref.bias.copy_(b)
+    xr = x.double().requires_grad_()
+    ref(xr).backward(dy.double())
+    norm = LayerNorm(16)
+    with torch.no_grad():
+        norm.weight.copy_(w)
+        norm.bias.copy_(b)
+    y, gx, gw, gb = _ln_grads(norm, x, dy)
+    assert y.dtype == torch.bfloat16  # bf16 out, as the next bf16 layer expects
+    assert _rel(gw, ref.weight.grad) < 1e-4 and _rel(gb, ref.bias.grad) < 1e-4
+    assert _rel(gx, xr.grad) < 1e-2  # the input gradient is bf16 (rounding only)
+    assert _rel(y.detach(), ref(x.double()).detach()) < 1e-2
+
+
+def test_autocast_norm_precision_is_torchs_bf16_layer_norm_exactly():
+    from dreamer_sac.world_model.networks import LayerNorm
+
+    x, w, b, dy = _ln_case(512, 32, seed=1)
+    ours, torchs = LayerNorm(32), torch.nn.LayerNorm(32)
+    for m in (ours, torchs):
+        with torch.no_grad():
+            m.weight.copy_(w)
+            m.bias.copy_(b)
+    ours.fp32 = False
+    for a, t in zip(_ln_grads(ours, x, dy), _ln_grads(torchs, x, dy)):
+        assert torch.equal(a, t)
+    # a float32 input is nn.LayerNorm's path in either setting
+    ours.fp32 = True
+    xf = x.float()
+    assert torch.equal(ours(xf), torchs(xf))
+
+
+def test_world_model_sets_the_norm_options_from_its_config():
+    from dreamer_sac.world_model.networks import ChannelLayerNorm, LayerNorm
+
+    for norm_precision, compiled in (("fp32", False), ("autocast", True)):
+        cfg = resolve("dreamer-sac", "debug", [f"world_model.norm_precision={norm_precision}",
+                                               f"world_model.compile_channel_norm={str(compiled).lower()}"])
+        wm = make_agent(cfg, CPU).world_model
+        norms = [m for m in wm.modules() if isinstance(m, LayerNorm)]
+        channel = [m for m in wm.modules() if isinstance(m, ChannelLayerNorm)]
+        # every LayerNorm of the model is ours: 4 encoder + 3 decoder channel norms, the MLPs, the RSSM's
+        assert len(channel) == 7 and len(norms) >= len(channel) + 3
+        assert not any(isinstance(m, torch.nn.LayerNorm) and not isinstance(m, LayerNorm) for m in wm.modules())
+        assert all(m.fp32 == (norm_precision == "fp32") for m in norms)
+        assert all(m.compiled == compiled for m in channel)
+    with pytest.raises(ConfigError, match="world_model.norm_precision='half'"):
+        resolve("dreamer-sac", "debug", ["world_model.norm_precision=half"])
+
+
+def _channel_case():
+    from dreamer_sac.world_model.networks import ChannelLayerNorm
+
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(8, 16, 8, 8, generator=g).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+    dy = torch.randn(8, 16, 8, 8, generator=g).to(torch.bfloat16)
+    norm = ChannelLayerNorm(16)
+    with torch.no_grad():
+        norm.norm.weight.copy_(torch.randn(16, generator=g) * 0.3 + 1)
+        norm.norm.bias.copy_(torch.randn(16, generator=g) * 0.1)
+    return norm, x, dy
+
+
+def _channel_grads(norm, x, dy):
+    xg = x.clone().requires_grad_()
+    norm.zero_grad()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = norm(xg)
+    y.backward(dy)
+    return y.detach(), xg.grad, norm.norm.weight.grad.clone(), norm.norm.bias.grad.clone()
+
+
+def test_compiled_channel_norm_matches_the_eager_float32_path():
+    pytest.importorskip("torch._inductor")
+    norm, x, dy = _channel_case()
+    eager = _channel_grads(norm, x, dy)
+    norm.compiled = True
+    compiled = _channel_grads(norm, x, dy)
+    for e, c in zip(eager, compiled):
+        assert e.dtype == c.dtype and e.shape == c.shape
+        torch.testing.assert_close(c.float(), e.float(), rtol=2e-2, atol=2e-2)  # bf16 outputs / input grads
+    torch.testing.assert_close(compiled[2], eager[2], rtol=1e-4, atol=1e-4)  # float32 weight / bias grads
+    torch.testing.assert_close(compiled[3], eager[3], rtol=1e-4, atol=1e-4)
+
+
+def test_compiled_channel_norm_is_eager_without_grad_and_falls_back_when_compiling_fails(monkeypatch):
+    from dreamer_sac.world_model import networks
+
+    norm, x, dy = _channel_case()
+    eager = _channel_grads(norm, x, dy)
+    norm.compiled = True
+    calls = []
+
+    def broken(*args):
+        calls.append(1)
+        raise RuntimeError("no C++ compiler found\nmore detail")
+
+    monkeypatch.setattr(networks, "_compiled_channel_norm", lambda: broken)
+    monkeypatch.setattr(networks, "_COMPILE_FAILED", False)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        norm(x)  # acting: never the compiled kernel
+    assert calls == []
+    with pytest.warns(RuntimeWarning, match="compile_channel_norm: torch.compile failed .*no C\\+\\+ compiler found"):
+        fallback = _channel_grads(norm, x, dy)
+    assert calls == [1]
+    for e, f in zip(eager, fallback):
+        assert torch.equal(e, f)
+    _channel_grads(norm, x, dy)  # later calls go straight to the eager path
+    assert calls == [1]

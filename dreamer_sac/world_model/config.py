@@ -82,6 +82,19 @@ class WorldModelConfig:
                           "'symexp_mean' = symexp(sum_i p_i b_i), biased towards the larger mode (the package's "
                           "decode before issue 12). The paper is silent.",
                   "choices": ["expected", "symexp_mean"]})
+    # --- numerics ---------------------------------------------------------------------------------
+    norm_precision: str = field(
+        default="fp32",
+        metadata={"help": "LayerNorms under bf16 mixed precision: 'fp32' = computed in float32 (bf16 in and out; "
+                          "statistics and weight/bias gradients in float32); 'autocast' = torch's bf16 layer_norm, "
+                          "whose CPU kernel sums the weight/bias gradients in bf16 (99% error on the bias gradient "
+                          "of the first channel LayerNorm at the cpu preset's sizes; issue 15). No effect in fp32.",
+                  "choices": ["fp32", "autocast"]})
+    compile_channel_norm: bool = field(
+        default=False,
+        metadata={"help": "Run the image encoder's and decoder's channel LayerNorms as torch.compile'd kernels while "
+                          "training (needs a C++ compiler on CPU; first update ~10-20 s slower; falls back to eager "
+                          "with a warning where compiling fails). Same math as norm_precision='fp32'."})
     # --- gradient routing (ablations A5/A6) ------------------------------------------------------
     grad_heads: Tuple[str, ...] = field(
         default=GRAD_HEAD_GROUPS,

@@ -20,7 +20,7 @@ from ..utils.precision import autocast
 from .config import GRAD_HEAD_GROUPS, WorldModelConfig
 from .distributions import make_bins, symexp, symlog, twohot_cross_entropy, twohot_decode
 from .networks import (MLP, ImageDecoder, VectorDecoder, build_observation_encoders, encode_observation,
-                       preprocess_image)
+                       preprocess_image, set_norm_options)
 from .rssm import RSSM, RSSMState
 
 __all__ = ["WorldModel", "HEAD_GROUP_MODULES"]
@@ -98,6 +98,8 @@ class WorldModel(nn.Module):
             **HEAD_GROUP_MODULES, "reward": tuple(f"{p.name}_head" for p in self.reward_parts)}
         self.cont_head = MLP(FA, 1, U, L)
         self.register_buffer("bins", make_bins(cfg.reward_bins, cfg.bins_low, cfg.bins_high), persistent=False)
+        # LayerNorm numerics under bf16 (issue 15): float32 statistics and weight/bias gradients
+        set_norm_options(self, fp32=cfg.norm_precision == "fp32", compiled=cfg.compile_channel_norm)
         # the optimiser is owned here so checkpointing can save self.optimizer.state_dict()
         # (fused=True measured no faster on CPU: benchmarks/results/ablations/fused_adam.json)
         self.optimizer = torch.optim.Adam(self.parameters(), lr=cfg.lr, eps=cfg.eps)

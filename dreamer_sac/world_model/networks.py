@@ -12,12 +12,15 @@ from __future__ import annotations
 
 from typing import List, Optional, Sequence, Tuple
 
+import warnings
+
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from .distributions import symlog
 
-__all__ = ["MLP", "hidden_layers", "ChannelLayerNorm", "ImageEncoder", "ImageDecoder", "VectorEncoder",
+__all__ = ["MLP", "hidden_layers", "LayerNorm", "ChannelLayerNorm", "set_norm_options", "ImageEncoder", "ImageDecoder", "VectorEncoder",
            "VectorDecoder", "build_observation_encoders", "encode_observation", "preprocess_image", "conv_out_size"]
 
 
@@ -39,7 +42,7 @@ def hidden_layers(in_dim: int, units: int, layers: int, bias: bool) -> List[nn.M
     mods: List[nn.Module] = []
     d = in_dim
     for _ in range(layers):
-        mods += [nn.Linear(d, units, bias=bias), nn.LayerNorm(units), nn.SiLU()]
+        mods += [nn.Linear(d, units, bias=bias), LayerNorm(units), nn.SiLU()]
         d = units
     return mods
 
@@ -75,15 +78,88 @@ class MLP(nn.Module):
         return y if y.dtype == torch.float32 else y.float()
 
 
+class LayerNorm(nn.LayerNorm):
+    """``nn.LayerNorm`` (same parameters and state-dict keys) that computes in float32 under
+    mixed precision: a bf16 input is cast up, normalised with the float32 weight and bias, and the
+    output cast back to bf16, so the statistics and the weight/bias gradients accumulate in float32.
+
+    Why (issue 15): torch's CPU ``layer_norm`` on a bf16 input (what autocast hands it) sums the
+    weight and bias gradients over the rows in bf16. Measured against float64 on the same bf16
+    inputs (torch 2.13, one thread): max relative error of the bias gradient 2% at 256 rows x 128,
+    8% at 4,096 x 16, 33% at 65,536 x 16 and 99% at 262,144 x 16 (the first channel LayerNorm of
+    the ``cpu`` preset's encoder: 256 images x 32 x 32 pixels x 16 channels); in float32 1e-7 to 1e-6.
+    The input gradient is fine either way (0.2-0.4%, bf16 rounding). ``fp32 = False``
+    (``world_model.norm_precision=autocast``) restores torch's bf16 path, as runs before 2026-12-17
+    trained. A float32 input takes ``nn.LayerNorm``'s path unchanged."""
+
+    fp32: bool = True  # world_model.norm_precision == "fp32" (set_norm_options)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dtype == torch.float32 or not self.fp32:
+            return super().forward(x)
+        return _layer_norm_fp32(x, self.weight, self.bias, self.eps, self.normalized_shape)
+
+
+def _layer_norm_fp32(x: torch.Tensor, weight, bias, eps: float, shape) -> torch.Tensor:
+    with torch.autocast(device_type=x.device.type, enabled=False):
+        y = F.layer_norm(x.float(), shape, weight, bias, eps)
+    return y.to(x.dtype)
+
+
+def _channel_layer_norm_fp32(x: torch.Tensor, weight, bias, eps: float) -> torch.Tensor:
+    """(N, C, H, W) -> LayerNorm over C at every pixel, float32 inside, the input's dtype out."""
+    return _layer_norm_fp32(x.permute(0, 2, 3, 1), weight, bias, eps, (x.shape[1],)).permute(0, 3, 1, 2)
+
+
+_COMPILED_CHANNEL_NORM = None  # torch.compile(_channel_layer_norm_fp32), built on first use
+
+
+def _compiled_channel_norm():
+    global _COMPILED_CHANNEL_NORM
+    if _COMPILED_CHANNEL_NORM is None:
+        _COMPILED_CHANNEL_NORM = torch.compile(_channel_layer_norm_fp32, dynamic=False)
+    return _COMPILED_CHANNEL_NORM
+
+
 class ChannelLayerNorm(nn.Module):
-    """LayerNorm over the channel dim of an NCHW tensor (each pixel normalised independently)."""
+    """LayerNorm over the channel dim of an NCHW tensor (each pixel normalised independently).
+
+    ``compiled = True`` (``world_model.compile_channel_norm``): while gradients are recorded
+    (training), the float32 channel norm runs as one ``torch.compile``'d kernel per input shape:
+    the same math as :class:`LayerNorm`'s float32 path, fused (forward and backward each one pass
+    instead of torch's per-pixel kernels over 16-64 channels). Without gradients (acting,
+    evaluation) and where compiling fails (a warning, then the eager path for the rest of the
+    process) it is the eager module."""
+
+    compiled: bool = False
 
     def __init__(self, channels: int, eps: float = 1e-5):
         super().__init__()
-        self.norm = nn.LayerNorm(channels, eps=eps)
+        self.norm = LayerNorm(channels, eps=eps)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        global _COMPILE_FAILED
+        if self.compiled and not _COMPILE_FAILED and torch.is_grad_enabled() and (self.norm.fp32 or x.dtype == torch.float32):
+            try:
+                return _compiled_channel_norm()(x, self.norm.weight, self.norm.bias, self.norm.eps)
+            except Exception as exc:  # no C++ compiler, an unsupported backend, ...: run eagerly
+                _COMPILE_FAILED = True
+                warnings.warn(f"world_model.compile_channel_norm: torch.compile failed ({type(exc).__name__}: "
+                              f"{str(exc).splitlines()[0] if str(exc) else ''}); the channel LayerNorms run "
+                              f"eagerly for the rest of this process", RuntimeWarning, stacklevel=2)
         return self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+
+
+_COMPILE_FAILED = False
+
+
+def set_norm_options(module: nn.Module, fp32: bool, compiled: bool = False) -> None:
+    """Set :attr:`LayerNorm.fp32` and :attr:`ChannelLayerNorm.compiled` on every such submodule."""
+    for m in module.modules():
+        if isinstance(m, LayerNorm):
+            m.fp32 = bool(fp32)
+        elif isinstance(m, ChannelLayerNorm):
+            m.compiled = bool(compiled)
 
 
 def conv_out_size(size: int, kernel: int, stride: int = 2, padding: int = 1) -> int:
@@ -174,7 +250,7 @@ class ImageDecoder(nn.Module):
         if proj == "full":
             self.proj = nn.Linear(feature_dim, n_first)
         elif proj == "bottleneck":
-            self.proj = nn.Sequential(nn.Linear(feature_dim, proj_units, bias=False), nn.LayerNorm(proj_units), nn.SiLU(),
+            self.proj = nn.Sequential(nn.Linear(feature_dim, proj_units, bias=False), LayerNorm(proj_units), nn.SiLU(),
                                       nn.Linear(proj_units, n_first))
         else:
             raise ValueError(f"decoder_proj must be 'full' or 'bottleneck', got {proj!r}")

@@ -28,7 +28,7 @@ import torch.nn.functional as F
 
 from .config import WorldModelConfig
 from .distributions import DiscreteLatent, GaussianLatent
-from .networks import MLP
+from .networks import MLP, LayerNorm
 
 __all__ = ["RSSMState", "LayerNormGRUCell", "RSSM"]
 
@@ -117,7 +117,7 @@ class LayerNormGRUCell(nn.Module):
         super().__init__()
         self.size, self.update_bias = size, update_bias
         self.linear = nn.Linear(input_size + size, 3 * size, bias=False)
-        self.norm = nn.LayerNorm(3 * size)
+        self.norm = LayerNorm(3 * size)
 
     def forward(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         parts = self.norm(self.linear(torch.cat([x, h], -1)))
@@ -143,12 +143,12 @@ class RSSM(nn.Module):
         H = cfg.hidden
         # input layer over concat(z_{t-1}, a_{t-1}); its weight is used column-split in observe()
         self.img_in = nn.Linear(self.stoch_dim + self.action_dim, H, bias=False)
-        self.img_in_norm = nn.LayerNorm(H)
+        self.img_in_norm = LayerNorm(H)
         self.gru = LayerNormGRUCell(H, cfg.deter)
         self.prior_net = MLP(cfg.deter, stats, H, 1)
         # posterior over concat(h_t, e_t); the e-columns are applied to all steps at once
         self.post_in = nn.Linear(cfg.deter + self.embed_dim, H, bias=False)
-        self.post_norm = nn.LayerNorm(H)
+        self.post_norm = LayerNorm(H)
         self.post_out = nn.Linear(H, stats)
         self.learned_init = cfg.initial_state == "learned"
         if self.learned_init:

@@ -97,6 +97,7 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--iters", type=int, default=15)
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--skip-time", action="store_true", help="accuracy only (it does not need the machine to itself)")
     args = ap.parse_args(argv)
     import torch
 
@@ -111,8 +112,9 @@ def main(argv=None):
         t, o = acc["torch_bf16"], acc["ours_fp32"]
         print(f"{rows:>8} x {c:<4} | {t['grad_input']:8.2e} {t['grad_weight']:8.2e} {t['grad_bias']:8.2e} | "
               f"{o['grad_input']:8.2e} {o['grad_weight']:8.2e} {o['grad_bias']:8.2e}")
-    print("\nchannel LayerNorm forward + backward, median s (bf16 channels-last maps)")
-    for preset, shapes in TIME_SHAPES.items():
+    if not args.skip_time:
+        print("\nchannel LayerNorm forward + backward, median s (bf16 channels-last maps)")
+    for preset, shapes in ({} if args.skip_time else TIME_SHAPES).items():
         rows = []
         for images, c, size in shapes:
             t = timing(images, c, size, args.iters)

@@ -85,19 +85,23 @@ class LayerNorm(nn.LayerNorm):
 
     Why (issue 15): torch's CPU ``layer_norm`` on a bf16 input (what autocast hands it) sums the
     weight and bias gradients over the rows in bf16. Measured against float64 on the same bf16
-    inputs (torch 2.13, one thread): max relative error of the bias gradient 2% at 256 rows x 128,
-    8% at 4,096 x 16, 33% at 65,536 x 16 and 99% at 262,144 x 16 (the first channel LayerNorm of
-    the ``cpu`` preset's encoder: 256 images x 32 x 32 pixels x 16 channels); in float32 1e-7 to 1e-6.
-    The input gradient is fine either way (0.2-0.4%, bf16 rounding). ``fp32 = False``
+    inputs (torch 2.13; ``benchmarks/layer_norm_bf16.py``): max relative error of the bias gradient
+    2% at 256 rows x 128, 5% at 4,096 x 16, 23% at 65,536 x 16 and 34% at 262,144 x 16 (the first
+    channel LayerNorm of the ``cpu`` preset's encoder: 256 images x 32 x 32 pixels x 16 channels)
+    with 2 threads, 99% there with one thread; this path: 1e-7 to 7e-6. The input gradient is the
+    same either way (0.2-0.3%, bf16 rounding). ``fp32 = False``
     (``world_model.norm_precision=autocast``) restores torch's bf16 path, as runs before 2026-12-17
-    trained. A float32 input takes ``nn.LayerNorm``'s path unchanged."""
+    trained. A float32 (or float64) input takes ``nn.LayerNorm``'s path unchanged."""
 
     fp32: bool = True  # world_model.norm_precision == "fp32" (set_norm_options)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.dtype == torch.float32 or not self.fp32:
+        if x.dtype not in _LOW_PRECISION or not self.fp32:  # float32 / float64: nn.LayerNorm as it is
             return super().forward(x)
         return _layer_norm_fp32(x, self.weight, self.bias, self.eps, self.normalized_shape)
+
+
+_LOW_PRECISION = (torch.bfloat16, torch.float16)
 
 
 def _layer_norm_fp32(x: torch.Tensor, weight, bias, eps: float, shape) -> torch.Tensor:
@@ -139,7 +143,8 @@ class ChannelLayerNorm(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         global _COMPILE_FAILED
-        if self.compiled and not _COMPILE_FAILED and torch.is_grad_enabled() and (self.norm.fp32 or x.dtype == torch.float32):
+        if self.compiled and not _COMPILE_FAILED and torch.is_grad_enabled() and \
+                (self.norm.fp32 or x.dtype not in _LOW_PRECISION) and x.dtype != torch.float64:
             try:
                 return _compiled_channel_norm()(x, self.norm.weight, self.norm.bias, self.norm.eps)
             except Exception as exc:  # no C++ compiler, an unsupported backend, ...: run eagerly

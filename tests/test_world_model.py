@@ -611,3 +611,26 @@ def test_next_state_heads_need_the_next_feature_and_ignore_the_action():
     paper = small_model(seed=3)
     assert paper.cfg.head_input == "state_action"
     assert torch.allclose(paper.heads(f0, torch.ones(4, ACT), f1)["cont"], paper.heads(f0, torch.ones(4, ACT))["cont"])
+
+
+def test_memory_order_flat_pairs_elements_and_views_dense_layouts():
+    from dreamer_sac.world_model.model import memory_order_flat
+
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(2, 3, 5, 4, 6, generator=g)
+    b = torch.randn(2, 3, 5, 4, 6, generator=g)
+    cl = lambda t: t.reshape(6, 5, 4, 6).contiguous(memory_format=torch.channels_last).reshape(2, 3, 5, 4, 6)
+    for x, y in ((a, b), (cl(a), cl(b)), (cl(a), b), (a, cl(b))):
+        fx, fy = memory_order_flat(x, y)
+        assert fx.dim() == 1 and fx.numel() == a.numel()
+        # same elements, paired index by index: the summed squared error is the unflattened one
+        torch.testing.assert_close((fx - fy).pow(2).sum(), (a - b).pow(2).sum())
+        torch.testing.assert_close(torch.sort(fx).values, torch.sort(a.reshape(-1)).values)
+    shares = lambda f, t: f.untyped_storage().data_ptr() == t.untyped_storage().data_ptr()
+    for x, y in ((cl(a), cl(b)), (a, b)):  # same dense layout: both flattened as views, no copy
+        fx, fy = memory_order_flat(x, y)
+        assert shares(fx, x) and shares(fy, y)
+    fx, fy = memory_order_flat(cl(a), b)  # another layout: the second is copied
+    assert not shares(fy, b)
+    with pytest.raises(ValueError, match="shapes differ"):
+        memory_order_flat(a, b[:, :2])

@@ -23,7 +23,19 @@ from .networks import (MLP, ImageDecoder, VectorDecoder, build_observation_encod
                        preprocess_image, set_norm_options)
 from .rssm import RSSM, RSSMState
 
-__all__ = ["WorldModel", "HEAD_GROUP_MODULES"]
+__all__ = ["WorldModel", "HEAD_GROUP_MODULES", "memory_order_flat"]
+
+
+def memory_order_flat(x: torch.Tensor, *others: torch.Tensor) -> Tuple[torch.Tensor, ...]:
+    """``x`` and ``others`` (same shape) as 1-D tensors whose element i is the same index of each:
+    all are permuted by the dim order of ``x``'s memory layout (largest stride first) before
+    flattening, so a dense ``x`` (contiguous, or channels-last over its last 3 dims) becomes a view,
+    as does each of ``others`` with the same layout (any other layout is copied, still paired).
+    For elementwise losses whose sum does not depend on the order of the elements."""
+    if any(o.shape != x.shape for o in others):
+        raise ValueError(f"memory_order_flat: shapes differ: {[tuple(t.shape) for t in (x, *others)]}")
+    order = sorted(range(x.dim()), key=lambda d: (-x.stride(d), d))
+    return tuple(t.permute(order).reshape(-1) for t in (x, *others))
 
 # head group (cfg.grad_heads) -> attribute names of its modules, for the default reward parts
 # (a model's own table is WorldModel.head_modules: one "<part>_head" per declared reward part)
@@ -277,7 +289,10 @@ class WorldModel(nn.Module):
         raw: Dict[str, torch.Tensor] = {}
         # observation NLL (unit-variance Gaussian up to a constant): sum over pixels / dims, mean over (B, T)
         # = (pred - target)^2 summed over pixels, mean over (B, T); one fused kernel
-        raw["image"] = F.mse_loss(self.image_decoder(inp["decoder"]), target, reduction="sum") / lead.numel()
+        # (over both tensors flattened in the decoder output's memory order: the sum is the same,
+        # but torch's reduction over a 5-D channels-last tensor is ~2x slower than over a flat view)
+        pred, flat_target = memory_order_flat(self.image_decoder(inp["decoder"]), target)
+        raw["image"] = F.mse_loss(pred, flat_target, reduction="sum") / lead.numel()
         raw["vector"] = (self.vector_decoder(inp["decoder"]) - symlog(b.vector)).pow(2).sum(-1).mean()
 
         # reward (Eq. 16) and continue heads, one row per transition t (see the alignment above):

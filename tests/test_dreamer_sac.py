@@ -287,7 +287,7 @@ def test_configs_saved_before_issue_12_load_with_the_old_behaviour():
     cfg = config_from_dict(old)
     assert cfg.world_model.twohot_decode == "symexp_mean"
     assert cfg.dreamer_sac.mask_terminal_starts is False and cfg.sac_baseline.target_encoder is False
-    assert new["world_model"]["norm_precision"] == "fp32" and cfg.world_model.norm_precision == "autocast"  # issue 15
+    assert new["world_model"]["norm_precision"] == "auto" and cfg.world_model.norm_precision == "autocast"  # issue 15
     assert config_from_dict(new).to_dict() == new  # a current config is rebuilt exactly
 
 

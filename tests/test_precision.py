@@ -284,6 +284,21 @@ def test_layer_norm_weight_and_bias_gradients_are_float32_accurate_under_bf16():
     assert _rel(y.detach(), ref(x.double()).detach()) < 1e-2
 
 
+def test_norm_precision_auto_is_float32_inside_on_cpu_only():
+    """'auto' (the default): float32 inside for bf16/fp16 inputs on CPU, torch's kernel on CUDA
+    (its layer_norm accumulates the weight/bias gradients in float32); float32 inputs never."""
+    from dreamer_sac.world_model.networks import LayerNorm
+
+    norm = LayerNorm(8)
+    assert norm.fp32 and norm.auto  # the defaults = norm_precision 'auto'
+    assert norm.fp32_inside(torch.bfloat16, "cpu") and norm.fp32_inside(torch.float16, "cpu")
+    assert not norm.fp32_inside(torch.bfloat16, "cuda") and not norm.fp32_inside(torch.float32, "cpu")
+    norm.auto = False  # 'fp32'
+    assert norm.fp32_inside(torch.bfloat16, "cuda") and norm.fp32_inside(torch.bfloat16, "cpu")
+    norm.fp32 = False  # 'autocast'
+    assert not norm.fp32_inside(torch.bfloat16, "cpu") and not norm.fp32_inside(torch.bfloat16, "cuda")
+
+
 def test_autocast_norm_precision_is_torchs_bf16_layer_norm_exactly():
     from dreamer_sac.world_model.networks import LayerNorm
 
@@ -305,7 +320,7 @@ def test_autocast_norm_precision_is_torchs_bf16_layer_norm_exactly():
 def test_world_model_sets_the_norm_options_from_its_config():
     from dreamer_sac.world_model.networks import ChannelLayerNorm, LayerNorm
 
-    for norm_precision, compiled in (("fp32", False), ("autocast", True)):
+    for norm_precision, compiled in (("auto", False), ("fp32", False), ("autocast", True)):
         cfg = resolve("dreamer-sac", "debug", [f"world_model.norm_precision={norm_precision}",
                                                f"world_model.compile_channel_norm={str(compiled).lower()}"])
         wm = make_agent(cfg, CPU).world_model
@@ -314,7 +329,7 @@ def test_world_model_sets_the_norm_options_from_its_config():
         # every LayerNorm of the model is ours: 4 encoder + 3 decoder channel norms, the MLPs, the RSSM's
         assert len(channel) == 7 and len(norms) >= len(channel) + 3
         assert not any(isinstance(m, torch.nn.LayerNorm) and not isinstance(m, LayerNorm) for m in wm.modules())
-        assert all(m.fp32 == (norm_precision == "fp32") for m in norms)
+        assert all(m.fp32 == (norm_precision != "autocast") and m.auto == (norm_precision == "auto") for m in norms)
         assert all(m.compiled == compiled for m in channel)
     with pytest.raises(ConfigError, match="world_model.norm_precision='half'"):
         resolve("dreamer-sac", "debug", ["world_model.norm_precision=half"])

@@ -84,12 +84,13 @@ class WorldModelConfig:
                   "choices": ["expected", "symexp_mean"]})
     # --- numerics ---------------------------------------------------------------------------------
     norm_precision: str = field(
-        default="fp32",
+        default="auto",
         metadata={"help": "LayerNorms under bf16 mixed precision: 'fp32' = computed in float32 (bf16 in and out; "
                           "statistics and weight/bias gradients in float32); 'autocast' = torch's bf16 layer_norm, "
-                          "whose CPU kernel sums the weight/bias gradients in bf16 (99% error on the bias gradient "
-                          "of the first channel LayerNorm at the cpu preset's sizes; issue 15). No effect in fp32.",
-                  "choices": ["fp32", "autocast"]})
+                          "whose CPU kernel sums the weight/bias gradients in bf16 (34% error on the bias gradient "
+                          "of the first channel LayerNorm at the cpu preset's sizes; issue 15); 'auto' = fp32 on CPU, "
+                          "autocast on CUDA (whose kernel accumulates them in float32). No effect in fp32.",
+                  "choices": ["auto", "fp32", "autocast"]})
     compile_channel_norm: bool = field(
         default=False,
         metadata={"help": "Run the image encoder's and decoder's channel LayerNorms as torch.compile'd kernels while "

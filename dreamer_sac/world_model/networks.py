@@ -89,14 +89,21 @@ class LayerNorm(nn.LayerNorm):
     2% at 256 rows x 128, 5% at 4,096 x 16, 23% at 65,536 x 16 and 34% at 262,144 x 16 (the first
     channel LayerNorm of the ``cpu`` preset's encoder: 256 images x 32 x 32 pixels x 16 channels)
     with 2 threads, 99% there with one thread; this path: 1e-7 to 7e-6. The input gradient is the
-    same either way (0.2-0.3%, bf16 rounding). ``fp32 = False``
-    (``world_model.norm_precision=autocast``) restores torch's bf16 path, as runs before 2026-12-17
-    trained. A float32 (or float64) input takes ``nn.LayerNorm``'s path unchanged."""
+    same either way (0.2-0.3%, bf16 rounding). ``world_model.norm_precision``: 'auto' (default)
+    = this on CPU, torch's kernel on CUDA (whose layer_norm accumulates them in float32); 'fp32' =
+    this everywhere; 'autocast' = torch's kernel everywhere, as runs before 2026-12-17 trained. A float32 (or float64) input takes ``nn.LayerNorm``'s path unchanged."""
 
-    fp32: bool = True  # world_model.norm_precision == "fp32" (set_norm_options)
+    fp32: bool = True  # world_model.norm_precision != "autocast" (set_norm_options)
+    # norm_precision == "auto": float32 inside only on CPU; CUDA's layer_norm kernels already
+    # accumulate the weight/bias gradients of bf16 inputs in float32 (torch's acc_type)
+    auto: bool = True
+
+    def fp32_inside(self, dtype: torch.dtype, device_type: str) -> bool:
+        """Whether an input of ``dtype`` on ``device_type`` is normalised in float32 here."""
+        return self.fp32 and dtype in _LOW_PRECISION and not (self.auto and device_type != "cpu")
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.dtype not in _LOW_PRECISION or not self.fp32:  # float32 / float64: nn.LayerNorm as it is
+        if not self.fp32_inside(x.dtype, x.device.type):  # float32 / float64 / CUDA (auto): nn.LayerNorm as it is
             return super().forward(x)
         return _layer_norm_fp32(x, self.weight, self.bias, self.eps, self.normalized_shape)
 
@@ -143,8 +150,8 @@ class ChannelLayerNorm(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         global _COMPILE_FAILED
-        if self.compiled and not _COMPILE_FAILED and torch.is_grad_enabled() and \
-                (self.norm.fp32 or x.dtype not in _LOW_PRECISION) and x.dtype != torch.float64:
+        if self.compiled and not _COMPILE_FAILED and torch.is_grad_enabled() and x.dtype != torch.float64 and \
+                (x.dtype not in _LOW_PRECISION or self.norm.fp32_inside(x.dtype, x.device.type)):
             try:
                 return _compiled_channel_norm()(x, self.norm.weight, self.norm.bias, self.norm.eps)
             except Exception as exc:  # no C++ compiler, an unsupported backend, ...: run eagerly
@@ -158,11 +165,12 @@ class ChannelLayerNorm(nn.Module):
 _COMPILE_FAILED = False
 
 
-def set_norm_options(module: nn.Module, fp32: bool, compiled: bool = False) -> None:
-    """Set :attr:`LayerNorm.fp32` and :attr:`ChannelLayerNorm.compiled` on every such submodule."""
+def set_norm_options(module: nn.Module, fp32: bool, compiled: bool = False, auto: bool = True) -> None:
+    """Set :attr:`LayerNorm.fp32` / :attr:`LayerNorm.auto` and :attr:`ChannelLayerNorm.compiled` on
+    every such submodule (``world_model.norm_precision``: fp32 = not 'autocast', auto = 'auto')."""
     for m in module.modules():
         if isinstance(m, LayerNorm):
-            m.fp32 = bool(fp32)
+            m.fp32, m.auto = bool(fp32), bool(auto)
         elif isinstance(m, ChannelLayerNorm):
             m.compiled = bool(compiled)
 

@@ -196,14 +196,14 @@ def _variant_fp32_channel_norm(agent):
 
 
 def _variant_norm_options(agent, **kw):
-    """world_model.norm_precision / compile_channel_norm on a built agent (networks.set_norm_options):
-    fp32=False is torch's bf16 layer_norm (the code before 2026-12-17), compiled=True the compiled channel norms."""
-    from dreamer_sac.world_model.networks import ChannelLayerNorm, LayerNorm, set_norm_options
+    """world_model.norm_precision / compile_channel_norm on a built agent (networks.set_norm_options),
+    the one not given as configured: norm_precision='autocast' is torch's bf16 layer_norm (the code
+    before 2026-12-17), compiled=True the compiled channel norms."""
+    from dreamer_sac.world_model.networks import set_norm_options
 
     wm = agent.world_model
-    fp32 = kw.get("fp32", all(m.fp32 for m in wm.modules() if isinstance(m, LayerNorm)))
-    compiled = kw.get("compiled", any(m.compiled for m in wm.modules() if isinstance(m, ChannelLayerNorm)))
-    set_norm_options(wm, fp32=fp32, compiled=compiled)
+    set_norm_options(wm, kw.get("norm_precision", wm.cfg.norm_precision),
+                     compiled=kw.get("compiled", wm.cfg.compile_channel_norm))
 
 
 # ideas measured against the current code: each function changes a freshly built agent (--variant / --ab)
@@ -216,9 +216,9 @@ VARIANTS = {
     "cat_critic": _variant_cat_critic,  # critic on concat(feat, action) also in the actor loss (no column split)
     "compile_wm": _variant_compile,  # torch.compile of the world-model loss
     "compile_convnets": _variant_compile_convnets,  # torch.compile of the image encoder and decoder only
-    "fp32_channel_norm": _variant_fp32_channel_norm,
-    "norm_autocast": lambda agent: _variant_norm_options(agent, fp32=False),  # torch's bf16 layer_norm (before 2026-12-17)
-    "compiled_channel_norm": lambda agent: _variant_norm_options(agent, compiled=True),  # compiled channel norms  # channel LayerNorms of the image nets in float32 under bf16
+    "fp32_channel_norm": _variant_fp32_channel_norm,  # channel LayerNorms of the image nets in float32 under bf16
+    "norm_autocast": lambda agent: _variant_norm_options(agent, norm_precision="autocast"),  # torch's bf16 layer_norm (before 2026-12-17)
+    "compiled_channel_norm": lambda agent: _variant_norm_options(agent, compiled=True),  # compiled channel norms
 }
 
 

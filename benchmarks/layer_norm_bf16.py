@@ -30,22 +30,33 @@ TIME_SHAPES = {"cpu": [(256, 16, 32), (256, 32, 16), (256, 64, 8), (256, 128, 4)
                "paper": [(512, 32, 42), (512, 64, 21), (512, 128, 10), (512, 256, 5)]}
 
 
-def accuracy(rows: int, channels: int, seed: int = 0):
+def ln_case(rows: int, channels: int, seed: int = 0):
+    """A LayerNorm test case (also used by tests/test_precision.py): bf16 input x of mean 0.5 and
+    std 2, weight ~ 1 + N(0, 0.3), bias ~ N(0, 0.1), bf16 upstream gradient dy."""
     import torch
-
-    from dreamer_sac.world_model.networks import LayerNorm
 
     g = torch.Generator().manual_seed(seed)
     x = (torch.randn(rows, channels, generator=g) * 2 + 0.5).to(torch.bfloat16)
     w = torch.randn(channels, generator=g) * 0.3 + 1
     b = torch.randn(channels, generator=g) * 0.1
     dy = torch.randn(rows, channels, generator=g).to(torch.bfloat16)
+    return x, w, b, dy
+
+
+def rel(a, ref) -> float:
+    """max |a - ref| / max |ref|, in float64."""
+    return float((a.detach().double() - ref).abs().max() / ref.abs().max())
+
+
+def accuracy(rows: int, channels: int, seed: int = 0):
+    import torch
+
+    from dreamer_sac.world_model.networks import LayerNorm
+
+    x, w, b, dy = ln_case(rows, channels, seed)
     xr = x.double().requires_grad_()
     wr, br = w.double().requires_grad_(), b.double().requires_grad_()
     torch.nn.functional.layer_norm(xr, (channels,), wr, br).backward(dy.double())
-
-    def rel(a, ref):
-        return float((a.double() - ref).abs().max() / ref.abs().max())
 
     out = {}
     for name, fp32 in (("torch_bf16", False), ("ours_fp32", True)):

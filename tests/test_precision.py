@@ -237,36 +237,41 @@ def test_checkpoint_is_float32_and_loads_in_either_precision(tmp_path, save_in, 
 
 
 # ------------------------------------------------------------------ LayerNorm numerics under bf16
-def _ln_case(rows: int, channels: int, seed: int = 0):
-    g = torch.Generator().manual_seed(seed)
-    x = (torch.randn(rows, channels, generator=g) * 2 + 0.5).to(torch.bfloat16)
-    w = torch.randn(channels, generator=g) * 0.3 + 1
-    b = torch.randn(channels, generator=g) * 0.1
-    dy = torch.randn(rows, channels, generator=g).to(torch.bfloat16)
-    return x, w, b, dy
+@pytest.fixture(scope="module")
+def ln_bench():
+    """benchmarks/layer_norm_bf16.py: its test case (ln_case) and error measure (rel)."""
+    import sys
+    from pathlib import Path
+
+    bench = str(Path(__file__).resolve().parents[1] / "benchmarks")
+    sys.path.insert(0, bench)
+    try:
+        import layer_norm_bf16
+    finally:
+        sys.path.remove(bench)
+    return layer_norm_bf16
 
 
-def _ln_grads(norm, x, dy):
-    """Gradients of sum(dy * norm(x)) for x, the weight and the bias, under bf16 autocast."""
+def _ln_grads(norm, x, dy, affine=None):
+    """Output and gradients of sum(dy * norm(x)) for x and the weight and bias of ``affine``
+    (default ``norm``; a ChannelLayerNorm's are in ``norm.norm``), under bf16 autocast."""
+    affine = norm if affine is None else affine
     xg = x.clone().requires_grad_()
     norm.zero_grad()
     with torch.autocast("cpu", dtype=torch.bfloat16):
         y = norm(xg)
     y.backward(dy)
-    return y, xg.grad, norm.weight.grad.clone(), norm.bias.grad.clone()
+    return y.detach(), xg.grad, affine.weight.grad.clone(), affine.bias.grad.clone()
 
 
-def _rel(a, ref):
-    return float((a.double() - ref).abs().max() / ref.abs().max())
-
-
-def test_layer_norm_weight_and_bias_gradients_are_float32_accurate_under_bf16():
+def test_layer_norm_weight_and_bias_gradients_are_float32_accurate_under_bf16(ln_bench):
     """65,536 rows x 16 channels (a channel LayerNorm of 64 images at 32 x 32): against float64 on
     the same bf16 inputs the weight and bias gradients are float32-accurate (torch's bf16 kernel,
     norm_precision='autocast', sums them in bf16: ~20-30% error here on torch 2.13)."""
     from dreamer_sac.world_model.networks import LayerNorm
 
-    x, w, b, dy = _ln_case(65_536, 16)
+    x, w, b, dy = ln_bench.ln_case(65_536, 16)
+    _rel = ln_bench.rel
     ref = torch.nn.LayerNorm(16).double()
     with torch.no_grad():
         ref.weight.copy_(w)
@@ -281,7 +286,7 @@ def test_layer_norm_weight_and_bias_gradients_are_float32_accurate_under_bf16():
     assert y.dtype == torch.bfloat16  # bf16 out, as the next bf16 layer expects
     assert _rel(gw, ref.weight.grad) < 1e-4 and _rel(gb, ref.bias.grad) < 1e-4
     assert _rel(gx, xr.grad) < 1e-2  # the input gradient is bf16 (rounding only)
-    assert _rel(y.detach(), ref(x.double()).detach()) < 1e-2
+    assert _rel(y, ref(x.double()).detach()) < 1e-2
 
 
 def test_norm_precision_auto_is_float32_inside_on_cpu_only():
@@ -299,10 +304,10 @@ def test_norm_precision_auto_is_float32_inside_on_cpu_only():
     assert not norm.fp32_inside(torch.bfloat16, "cpu") and not norm.fp32_inside(torch.bfloat16, "cuda")
 
 
-def test_autocast_norm_precision_is_torchs_bf16_layer_norm_exactly():
+def test_autocast_norm_precision_is_torchs_bf16_layer_norm_exactly(ln_bench):
     from dreamer_sac.world_model.networks import LayerNorm
 
-    x, w, b, dy = _ln_case(512, 32, seed=1)
+    x, w, b, dy = ln_bench.ln_case(512, 32, seed=1)
     ours, torchs = LayerNorm(32), torch.nn.LayerNorm(32)
     for m in (ours, torchs):
         with torch.no_grad():
@@ -349,12 +354,7 @@ def _channel_case():
 
 
 def _channel_grads(norm, x, dy):
-    xg = x.clone().requires_grad_()
-    norm.zero_grad()
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        y = norm(xg)
-    y.backward(dy)
-    return y.detach(), xg.grad, norm.norm.weight.grad.clone(), norm.norm.bias.grad.clone()
+    return _ln_grads(norm, x, dy, affine=norm.norm)
 
 
 def test_compiled_channel_norm_matches_the_eager_float32_path():

@@ -111,8 +111,7 @@ class WorldModel(nn.Module):
         self.cont_head = MLP(FA, 1, U, L)
         self.register_buffer("bins", make_bins(cfg.reward_bins, cfg.bins_low, cfg.bins_high), persistent=False)
         # LayerNorm numerics under bf16 (issue 15): float32 statistics and weight/bias gradients
-        set_norm_options(self, fp32=cfg.norm_precision != "autocast", auto=cfg.norm_precision == "auto",
-                         compiled=cfg.compile_channel_norm)
+        set_norm_options(self, cfg.norm_precision, compiled=cfg.compile_channel_norm)
         # the optimiser is owned here so checkpointing can save self.optimizer.state_dict()
         # (fused=True measured no faster on CPU: benchmarks/results/ablations/fused_adam.json)
         self.optimizer = torch.optim.Adam(self.parameters(), lr=cfg.lr, eps=cfg.eps)

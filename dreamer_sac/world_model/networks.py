@@ -165,12 +165,14 @@ class ChannelLayerNorm(nn.Module):
 _COMPILE_FAILED = False
 
 
-def set_norm_options(module: nn.Module, fp32: bool, compiled: bool = False, auto: bool = True) -> None:
-    """Set :attr:`LayerNorm.fp32` / :attr:`LayerNorm.auto` and :attr:`ChannelLayerNorm.compiled` on
-    every such submodule (``world_model.norm_precision``: fp32 = not 'autocast', auto = 'auto')."""
+def set_norm_options(module: nn.Module, norm_precision: str = "auto", compiled: bool = False) -> None:
+    """``world_model.norm_precision`` ('auto' | 'fp32' | 'autocast') and ``compile_channel_norm`` on
+    every :class:`LayerNorm` (fp32 = not 'autocast', auto = 'auto') and :class:`ChannelLayerNorm`."""
+    if norm_precision not in ("auto", "fp32", "autocast"):
+        raise ValueError(f"norm_precision must be 'auto', 'fp32' or 'autocast', got {norm_precision!r}")
     for m in module.modules():
         if isinstance(m, LayerNorm):
-            m.fp32, m.auto = bool(fp32), bool(auto)
+            m.fp32, m.auto = norm_precision != "autocast", norm_precision == "auto"
         elif isinstance(m, ChannelLayerNorm):
             m.compiled = bool(compiled)
 

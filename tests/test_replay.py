@@ -123,6 +123,65 @@ def test_sample_is_uniform_over_all_valid_starts():
     assert counts.min() > 0.75 * expected and counts.max() < 1.25 * expected
 
 
+def test_terminal_rows_are_the_held_terminated_rows():
+    buf = make(capacity=30)
+    assert len(buf.terminal_rows()) == 0
+    fill(buf, 6, length=6)  # 42 rows, held 12..41; episodes 0, 2, 4 terminated at their row 5
+    # episode e starts at absolute 7e; terminated row 7e + 5 for e = 0, 2, 4 -> 5, 19, 33 (5 is evicted)
+    assert buf.terminal_rows().tolist() == [19, 33]
+    buf.add_batch(**episode_rows(42, 6, terminated=True))  # held 19..48: adds 47
+    assert buf.terminal_rows().tolist() == [19, 33, 47]
+
+
+def test_terminal_starts_hold_the_terminal_row_and_its_final_row_at_uniform_positions():
+    buf = make(capacity=30)
+    fill(buf, 6, length=6)  # terminal rows 19 and 33; held 12..41
+    seq = 5
+    starts = buf.sample_terminal_starts(40000, seq)
+    assert starts.min() >= buf.oldest and (starts + seq).max() <= buf.total_added
+    for e in (19, 33):  # each segment holds e and e + 1; e takes positions 0..T-2 equally often
+        mine = starts[(starts <= e) & (starts + seq >= e + 2)]
+        pos = e - mine
+        counts = np.bincount(pos, minlength=seq - 1)
+        assert counts.size == seq - 1  # never at the last position (its final row would be cut)
+        assert counts.min() > 0.85 * counts.mean() and counts.max() < 1.15 * counts.mean()
+    # every start serves one of the two (20000 each, within sampling noise)
+    near = ((starts <= 19) & (starts + seq >= 21)) | ((starts <= 33) & (starts + seq >= 35))
+    assert near.all()
+    assert abs(((starts <= 19) & (starts + seq >= 21)).sum() - 20000) < 600
+
+
+def test_terminal_start_near_the_newest_row_is_moved_inside_and_keeps_both_rows():
+    buf = make(capacity=30)
+    fill(buf, 5, length=6)  # 35 rows; terminal rows 5, 19, 33; row 34 is the newest
+    seq = 8
+    starts = buf.sample_terminal_starts(5000, seq)
+    assert starts.max() == buf.total_added - seq == 27  # 33 at position 6 would start at 27: fine; clipped there
+    assert ((starts <= 33) & (starts + seq >= 35)).sum() + ((starts <= 19) & (starts + seq >= 21)).sum() \
+        + ((starts <= 5) & (starts + seq >= 7)).sum() == 5000
+
+
+def test_sample_with_terminal_fraction_mixes_uniform_and_terminal_segments():
+    buf = make(capacity=200)
+    fill(buf, 20, length=6)  # 140 rows; 10 terminated episodes
+    b = buf.sample(16, 4, terminal_fraction=0.25)
+    term = b.terminated.numpy()
+    assert b.shape == (16, 4) and term[12:].sum(1).tolist() == [1, 1, 1, 1]  # the last round(16 * 0.25) = 4
+    ids = row_ids(b)
+    assert (np.diff(ids, axis=1) == 1).all()
+    # fraction 0 draws exactly as before (same rng stream as sample_starts)
+    a, c = make(capacity=200, seed=3), make(capacity=200, seed=3)
+    fill(a, 20), fill(c, 20)
+    assert (row_ids(a.sample(16, 4, terminal_fraction=0.0)) == a.gather(c.sample_starts(16, 4), 4).vector[..., 0]
+            .numpy().astype(np.int64)).all()
+    # no terminal row held yet: uniform
+    d = make(capacity=200)
+    d.add_batch(**episode_rows(0, 12, terminated=False))
+    assert d.sample(8, 4, terminal_fraction=1.0).shape == (8, 4)
+    with pytest.raises(ValueError, match="terminal_fraction"):
+        buf.sample(4, 4, terminal_fraction=1.5)
+
+
 def test_sampling_is_reproducible_and_rng_state_round_trips():
     a, b = make(seed=3), make(seed=3)
     fill(a, 5)
@@ -281,3 +340,27 @@ def test_load_rejects_bad_files_with_clear_errors(tmp_path):
     (d / "manifest.json").write_text('{"format": "dreamer_sac.replay/1", "tot')
     with pytest.raises(ValueError, match="manifest.json"):
         make().load(d)
+
+
+@pytest.mark.parametrize("algo", ["dreamer-sac", "dreamerv3"])
+def test_train_terminal_fraction_reaches_the_world_model_batches(algo):
+    """train.terminal_fraction is read by both world-model agents' shared sampling step."""
+    import dreamer_sac
+    from dreamer_sac.config import ConfigError
+
+    cfg = dreamer_sac.make_config(algo, "debug", ["train.terminal_fraction=0.5"])
+    agent = dreamer_sac.build_agent(cfg, "cpu")
+    assert agent.terminal_fraction == 0.5 and dreamer_sac.build_agent(dreamer_sac.make_config(algo, "debug"), "cpu") \
+        .terminal_fraction == 0.0
+    calls = []
+
+    class Spy:
+        def sample(self, batch_size, seq_len, device, terminal_fraction=0.0):
+            calls.append((batch_size, seq_len, terminal_fraction))
+            raise StopIteration
+
+    with pytest.raises(StopIteration):
+        agent.world_model_step(Spy())
+    assert calls == [(cfg.train.batch_size, cfg.train.seq_len, 0.5)]
+    with pytest.raises(ConfigError, match="terminal_fraction"):
+        dreamer_sac.make_config(algo, "debug", ["train.terminal_fraction=1.5"])

@@ -82,14 +82,16 @@ def _dreamer_sac(cfg, device, shape):
     from dreamer_sac.agents.dreamer_sac import DreamerSACAgent
 
     return DreamerSACAgent(cfg.world_model, cfg.sac, cfg.dreamer_sac, batch_size=cfg.train.batch_size,
-                           seq_len=cfg.train.seq_len, device=device, reward_parts=cfg.env.reward_parts, **shape)
+                           seq_len=cfg.train.seq_len, device=device, reward_parts=cfg.env.reward_parts,
+                          terminal_fraction=cfg.train.terminal_fraction, **shape)
 
 
 def _dreamerv3(cfg, device, shape):
     from dreamer_sac.agents.dreamerv3 import DreamerV3Agent
 
     return DreamerV3Agent(cfg.world_model, cfg.dreamerv3, batch_size=cfg.train.batch_size,
-                          seq_len=cfg.train.seq_len, device=device, reward_parts=cfg.env.reward_parts, **shape)
+                          seq_len=cfg.train.seq_len, device=device, reward_parts=cfg.env.reward_parts,
+                          terminal_fraction=cfg.train.terminal_fraction, **shape)
 
 
 def _sac(cfg, device, shape):

@@ -61,9 +61,10 @@ class WorldModelAgent(Agent):
     """
 
     def __init__(self, wm_cfg: WorldModelConfig, image_shape, vector_dim: int, action_dim: int, batch_size: int,
-                 seq_len: int, device, reward_parts=None):
+                 seq_len: int, device, reward_parts=None, terminal_fraction: float = 0.0):
         super().__init__(device)
         self.batch_size, self.seq_len = int(batch_size), int(seq_len)
+        self.terminal_fraction = float(terminal_fraction)  # train.terminal_fraction (SequenceReplay.sample)
         self.action_dim = int(action_dim)
         # one reward head per part the environment declares (None: the paper's three)
         self.world_model = WorldModel(wm_cfg, tuple(image_shape), vector_dim, action_dim,
@@ -119,7 +120,7 @@ class WorldModelAgent(Agent):
         world-model update; returns (batch, detached posterior states (B, T), metrics). Shared by
         Dreamer-SAC and the DreamerV3 baseline so both train the world model identically."""
         with timing.phase("sample"):
-            batch = replay.sample(self.batch_size, self.seq_len, self.device)
+            batch = replay.sample(self.batch_size, self.seq_len, self.device, terminal_fraction=self.terminal_fraction)
         with timing.phase("world_model"):
             posterior, metrics = self.world_model.train_step(batch)
         return batch, posterior, metrics

@@ -91,6 +91,7 @@ class SequenceReplay(ChunkPersistence):
         self._size = 0  # rows currently held: absolute range [total - size, total)
         self._lineage = secrets.token_hex(4)  # identifies this row history for incremental saves
         self._trans_cache: Tuple[int, Optional[np.ndarray]] = (-1, None)
+        self._term_cache: Tuple[int, Optional[np.ndarray]] = (-1, None)
 
     def __len__(self) -> int:
         return self._size
@@ -218,6 +219,7 @@ class SequenceReplay(ChunkPersistence):
             self._data[k][p] = 0
         self._data["is_last"][p] = 1.0
         self._trans_cache = (-1, None)
+        self._term_cache = (-1, None)
 
     @property
     def reward_parts(self) -> Tuple[str, ...]:
@@ -276,9 +278,56 @@ class SequenceReplay(ChunkPersistence):
             out[k] = t
         return SequenceBatch(**out)
 
-    def sample(self, batch_size: int, seq_len: int, device: Union[str, torch.device] = "cpu") -> SequenceBatch:
-        """B segments of T consecutive rows, start uniform over all valid starts. Shapes as SequenceBatch."""
-        return self.gather(self.sample_starts(batch_size, seq_len), seq_len, device)
+    def terminal_rows(self) -> np.ndarray:
+        """Absolute indices (ascending) of the held rows whose transition terminated (``terminated == 1``:
+        collision, out of road, arrival; the row before the episode's final observation), once that
+        final observation row is held too."""
+        total, cached = self._term_cache
+        if total == self._total and cached is not None:
+            return cached
+        held = np.arange(self.oldest, self._total, dtype=np.int64)
+        rows = held[self._data["terminated"][held % self.capacity] != 0]
+        rows = rows[rows + 1 < self._total]  # its final observation row is held too
+        self._term_cache = (self._total, rows)
+        return rows
+
+    def sample_terminal_starts(self, batch_size: int, seq_len: int) -> np.ndarray:
+        """Absolute starts of ``batch_size`` valid segments of ``seq_len`` rows that each hold a
+        terminated transition row e and its final observation e + 1.
+
+        The terminal row is drawn uniformly among the held ones and its position in the segment
+        uniformly from 0 .. T - 2 (so it is followed by its final observation), the way a uniform
+        segment would place it; a start that would leave the held range is moved back inside it,
+        which keeps both rows in the segment (a segment never holds fewer than the two). With no
+        terminal row held yet the starts are uniform (:meth:`sample_starts`).
+        """
+        rows = self.terminal_rows()
+        if len(rows) == 0:
+            return self.sample_starts(batch_size, seq_len)
+        if seq_len < 2:
+            raise ValueError(f"seq_len must be >= 2 to hold a terminal transition and its final row, got {seq_len}")
+        if self._size < seq_len:
+            raise ValueError(f"replay holds {self._size} rows, need at least seq_len={seq_len}")
+        e = rows[self._rng.integers(0, len(rows), size=batch_size)]
+        pos = self._rng.integers(0, seq_len - 1, size=batch_size)
+        return np.clip(e - pos, self.oldest, self._total - seq_len)
+
+    def sample(self, batch_size: int, seq_len: int, device: Union[str, torch.device] = "cpu",
+               terminal_fraction: float = 0.0) -> SequenceBatch:
+        """B segments of T consecutive rows, start uniform over all valid starts. Shapes as SequenceBatch.
+
+        ``terminal_fraction`` > 0: the last ``round(B * terminal_fraction)`` segments each hold a
+        terminated transition (:meth:`sample_terminal_starts`), the others stay uniform.
+        """
+        if not 0.0 <= float(terminal_fraction) <= 1.0:
+            raise ValueError(f"terminal_fraction must be in [0, 1], got {terminal_fraction}")
+        n_term = int(round(batch_size * float(terminal_fraction)))
+        if n_term == 0:
+            return self.gather(self.sample_starts(batch_size, seq_len), seq_len, device)
+        starts = self.sample_terminal_starts(n_term, seq_len)
+        if n_term < batch_size:
+            starts = np.concatenate([self.sample_starts(batch_size - n_term, seq_len), starts])
+        return self.gather(starts, seq_len, device)
 
     def _transition_starts(self) -> np.ndarray:
         total, cached = self._trans_cache

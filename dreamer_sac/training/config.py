@@ -26,6 +26,11 @@ class TrainConfig:
                                        "0.25 = one iteration every 4 steps; 2 = two per step."})
     batch_size: int = field(default=16, metadata={"range": ">= 1", "help": "Replay segments per iteration B (paper: 16)."})
     seq_len: int = field(default=32, metadata={"range": ">= 2", "help": "Segment length T (paper: 32)."})
+    terminal_fraction: float = field(
+        default=0.0, metadata={"range": "[0, 1]", "help": "Share of the B replay segments of a world-model update drawn so that "
+                                           "each holds a terminated transition (collision, out of road, arrival) "
+                                           "and its final row; 0 = all uniform (paper). Rare terminal rewards "
+                                           "(arrival +10) reach the heads more often (docs/world_model.md)."})
     replay_capacity: Optional[int] = field(
         default=None, metadata={"help": "Replay rows; None = total_steps plus room for one final-observation row per episode."})
     eval_every: int = field(default=5_000, metadata={"range": ">= 0", "help": "Env steps between evaluations on the test scenarios (0 = only at the end)."})

@@ -285,8 +285,8 @@ class SequenceReplay(ChunkPersistence):
         total, cached = self._term_cache
         if total == self._total and cached is not None:
             return cached
-        held = np.arange(self.oldest, self._total, dtype=np.int64)
-        rows = held[self._data["terminated"][held % self.capacity] != 0]
+        phys = np.flatnonzero(self._data["terminated"])  # unwritten slots are zero
+        rows = np.sort(self.oldest + (phys - self.oldest) % self.capacity)  # physical slot -> absolute index
         rows = rows[rows + 1 < self._total]  # its final observation row is held too
         self._term_cache = (self._total, rows)
         return rows

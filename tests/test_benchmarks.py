@@ -204,3 +204,26 @@ def test_env_overlap_rate_counts_only_steps_past_prefill():
         env_overlap.post_prefill_rate(lines[:2], prefill=1000)
     assert env_overlap.parse_side("serial:train.overlap_env=false,train.threads=2") == \
         ("serial", ["train.overlap_env=false", "train.threads=2"])
+
+
+def test_paired_screen_pairs_finals_by_seed_and_reproduces_the_committed_656f55c_summary():
+    """The 656f55c screen's committed numbers come out of paired_screen.py from the committed run files,
+    and the paired difference is the hand-computed mean of the per-seed differences."""
+    sys.path.insert(0, str(BENCH))
+    try:
+        import paired_screen
+    finally:
+        sys.path.remove(str(BENCH))
+    learning = BENCH / "results" / "learning_cpu"
+    out = paired_screen.summarize(learning / "final_656f55c_runs", "656f55c", "x")
+    p = out["paired"]
+    assert p["seeds"] == [1, 2]
+    assert p["new_return"] == pytest.approx([244.03, 233.61], abs=0.01)  # the runs' 50-episode evaluations
+    assert p["old_return"] == pytest.approx([207.76, 287.94], abs=0.01)  # final/ (276d1e1), same seeds
+    assert p["return_difference_mean"] == pytest.approx(((244.03 - 207.76) + (233.61 - 287.94)) / 2, abs=0.01)
+    lo, hi = p["return_difference_bootstrap95"]
+    assert lo == pytest.approx(233.61 - 287.94, abs=0.01) and hi == pytest.approx(244.03 - 207.76, abs=0.01)
+    committed = json.loads((learning / "final_656f55c" / "summary.json").read_text())
+    assert committed["paired"] == p
+    text = paired_screen.render(out, "T", "n")
+    assert "| 1 | 656f55c 44,184 | 244.0 ± 75.2 | 0% |" in text and "| 1 | 276d1e1 30,000 (reference) |" in text

@@ -21,11 +21,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import random
 import sys
 from pathlib import Path
 
-LEARNING = Path(__file__).resolve().parent / "results" / "learning_cpu"
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from dreamer_sac.experiments.stats import bootstrap_ci  # noqa: E402
+
+LEARNING = ROOT / "benchmarks" / "results" / "learning_cpu"
 REFERENCE_COMMIT = "276d1e1"
 KEYS = ("return_mean", "return_std", "success_rate", "end_crash_vehicle", "end_out_of_road", "end_time_out",
         "route_completion_mean", "avg_speed_kmh", "crash_rate")
@@ -34,7 +38,7 @@ KEYS = ("return_mean", "return_std", "success_rate", "end_crash_vehicle", "end_o
 def run_points(run_dir: Path):
     """(step, summary) of every evaluated checkpoint of one screen run, by step."""
     out = []
-    for f in sorted(run_dir.glob("eval_test_ckpt_*.json")):
+    for f in run_dir.glob("eval_test_ckpt_*.json"):
         d = json.loads(f.read_text())
         out.append((int(d["step"]), d["summary"]))
     return sorted(out, key=lambda p: p[0])
@@ -47,11 +51,10 @@ def reference(seed: int, root: Path = LEARNING):
     return [(int(p["step"]), p) for p in d["points"]], d["counters"], json.loads(final.read_text())["summary"]
 
 
-def bootstrap_mean(xs, n=10_000, seed=0):
-    """95% percentile-bootstrap interval of the mean of ``xs``."""
-    rng = random.Random(seed)
-    means = sorted(sum(rng.choice(xs) for _ in xs) / len(xs) for _ in range(n))
-    return [means[int(0.025 * n)], means[int(0.975 * n) - 1]]
+def bootstrap_mean(xs):
+    """95% percentile-bootstrap interval of the mean of ``xs`` over seeds (the report's bootstrap_ci)."""
+    _, low, high = bootstrap_ci(xs)
+    return [low, high]
 
 
 def summarize(runs: Path, commit: str, what: str, root: Path = LEARNING):

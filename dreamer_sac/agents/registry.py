@@ -83,7 +83,7 @@ def _dreamer_sac(cfg, device, shape):
 
     return DreamerSACAgent(cfg.world_model, cfg.sac, cfg.dreamer_sac, batch_size=cfg.train.batch_size,
                            seq_len=cfg.train.seq_len, device=device, reward_parts=cfg.env.reward_parts,
-                          terminal_fraction=cfg.train.terminal_fraction, **shape)
+                           terminal_fraction=cfg.train.terminal_fraction, **shape)
 
 
 def _dreamerv3(cfg, device, shape):

@@ -90,6 +90,11 @@ class SequenceReplay(ChunkPersistence):
         self._total = 0  # absolute index of the next row to be written
         self._size = 0  # rows currently held: absolute range [total - size, total)
         self._lineage = secrets.token_hex(4)  # identifies this row history for incremental saves
+        self._invalidate_derived()
+
+    def _invalidate_derived(self) -> None:
+        """Forget the index arrays derived from the rows (valid transition starts, terminal rows);
+        each is also recomputed whenever rows were added since (keyed by ``_total``)."""
         self._trans_cache: Tuple[int, Optional[np.ndarray]] = (-1, None)
         self._term_cache: Tuple[int, Optional[np.ndarray]] = (-1, None)
 
@@ -218,8 +223,7 @@ class SequenceReplay(ChunkPersistence):
         for k in ("action",) + self.reward_parts + ("terminated", "truncated"):
             self._data[k][p] = 0
         self._data["is_last"][p] = 1.0
-        self._trans_cache = (-1, None)
-        self._term_cache = (-1, None)
+        self._invalidate_derived()
 
     @property
     def reward_parts(self) -> Tuple[str, ...]:

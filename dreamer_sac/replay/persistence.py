@@ -230,8 +230,7 @@ class ChunkPersistence:
         # (A different chunk_rows would map the same file names to other row ranges: new lineage too.)
         same = total == saved_total and int(m["chunk_rows"]) == self.chunk_rows
         self._lineage = str(m["lineage"]) if same else secrets.token_hex(4)
-        self._trans_cache = (-1, None)
-        self._term_cache = (-1, None)
+        self._invalidate_derived()
 
     @classmethod
     def from_dir(cls, directory: PathLike, capacity: Optional[int] = None, seed: int = 0, upto: Optional[int] = None) -> "SequenceReplay":

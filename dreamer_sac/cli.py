@@ -3,7 +3,7 @@
     dreamer-sac env-check [--scenarios train|test|long] [--steps N] [--set env.key=value ...]
     dreamer-sac train --algo {dreamer-sac,dreamerv3,sac,ppo} --preset {paper,cpu,debug} [--set key=value ...]
                       [--seed N] [--out DIR] [--minutes M] [--resume DIR]
-    dreamer-sac eval RUN_OR_CHECKPOINT --scenarios {train,test,long} [--episodes N] [--seeds 5000-5049]
+    dreamer-sac eval RUN_OR_CHECKPOINT --scenarios {train,test,val,long} [--best] [--episodes N] [--seeds 5000-5049]
                      [--map CCC] [--traffic-density 0.3] [--set env.KEY=VALUE] [--set env.metadrive.KEY=VALUE]
     dreamer-sac imagine RUN_OR_CHECKPOINT [--scenarios test] [--scenario 0] [--context 5] [--horizon 30]
     dreamer-sac experiment {compare,horizon,ablation,bias} --preset {cpu,paper,debug} --seeds N --out DIR
@@ -63,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval", help="evaluate a run or checkpoint with the deterministic policy")
     p.add_argument("path", help="run directory or checkpoint directory")
-    p.add_argument("--scenarios", default="test", choices=["train", "test", "long"],
+    p.add_argument("--scenarios", default="test", choices=["train", "test", "val", "long"],
                    help="scenario set to start from (its map seeds and road; the flags below change them)")
     p.add_argument("--episodes", type=int, default=None, help="episodes (default: one per scenario of the set)")
     p.add_argument("--seeds", default=None, metavar="A-B", help="map seeds to drive, inclusive, e.g. 5000-5049")
@@ -77,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stochastic", action="store_true",
                    help="act with the sampled (exploring) policy instead of the deterministic one, for analysis; "
                         "the output files get the suffix _stochastic")
+    p.add_argument("--best", action="store_true",
+                   help="evaluate the run's validation-selected policy (RUN/best/, from train.val_every) instead of "
+                        "its newest checkpoint; the output files get the suffix _best")
     p.add_argument("--out", default=None, help="where to write eval JSON/markdown (default: the run directory)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads for acting (default: the run's train.threads rule; give 1 when several "

@@ -227,3 +227,46 @@ def test_paired_screen_pairs_finals_by_seed_and_reproduces_the_committed_656f55c
     assert committed["paired"] == p
     text = paired_screen.render(out, "T", "n")
     assert "| 1 | 656f55c 44,184 | 244.0 ± 75.2 | 0% |" in text and "| 1 | 276d1e1 30,000 (reference) |" in text
+
+
+def test_posthoc_selection_validates_the_trainers_steps_and_picks_with_its_rule(tmp_path, monkeypatch):
+    """benchmarks/posthoc_selection.py replays train.val_every on saved checkpoints: the candidate
+    steps are the trainer's (multiples of val_every from val_from on, plus the final), the pick is
+    Selection's, and the paired summary is the hand-computed mean of best − final."""
+    sys.path.insert(0, str(BENCH))
+    try:
+        import posthoc_selection as ps
+    finally:
+        sys.path.remove(str(BENCH))
+    assert ps.candidates([1500, 3000, 4500, 6000, 7000], 3000, 3000) == [3000, 6000, 7000]
+    assert ps.candidates([1500, 3000], 4500, 3000) == [3000], "with nothing due, the final checkpoint alone"
+    assert ps.candidates([], 0, 10) == []
+    val = {3000: 10.0, 6000: 30.0, 7000: 20.0}
+    test = {3000: 100.0, 6000: 250.0, 7000: 150.0}
+
+    def fake_eval(run, step, scenarios, episodes, cache):
+        ret = (val if scenarios == "val" else test)[step]
+        return {"return_mean": ret, "success_rate": ret / 1000, "end_time_out": 0.0, "episodes": episodes}
+
+    monkeypatch.setattr(ps, "evaluate", fake_eval)
+    monkeypatch.setattr(ps, "list_checkpoints", lambda d: [(s, None) for s in (1500, 3000, 4500, 6000, 7000)])
+    run = tmp_path / "screen" / "dreamer-sac_s4"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"seed": 4}))
+    args = ps.argparse.Namespace(start=3000, every=3000, val_episodes=20, test_episodes=50, cache=tmp_path)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1) as pool:
+        row = ps.select_run(run, args, pool)
+    assert row["seed"] == 4 and row["best_step"] == 6000 and row["final_step"] == 7000
+    assert [e["step"] for e in row["selection"]["history"]] == [3000, 6000, 7000]
+    assert row["best_test"]["return_mean"] == 250.0 and row["final_test"]["return_mean"] == 150.0
+    other = dict(row, best_test={"return_mean": 200.0, "success_rate": 0.2},
+                 final_test={"return_mean": 220.0, "success_rate": 0.4})
+    s = ps.summarize([row, other])
+    assert s["return_mean"]["best_minus_final"]["mean"] == pytest.approx(((250 - 150) + (200 - 220)) / 2)
+    assert s["return_mean"]["best"]["mean"] == pytest.approx(225.0)
+    assert s["success_rate"]["best_minus_final"]["low"] == pytest.approx(-0.2)
+    doc = {"commit": "c", "val_episodes": 20, "from": 3000, "every": 3000, "test_episodes": 50, "command": "x",
+           "runs": [row], "summary": ps.summarize([row])}
+    assert "| screen/dreamer-sac_s4 | 4 | 3k: 10/1%, 6k: 30/3%, 7k: 20/2% | 6,000 | **250.0**, 25%, 0% |" in ps.markdown(doc)

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 
 from dreamer_sac.config import ConfigError
@@ -13,12 +15,21 @@ from dreamer_sac.utils.rundir import RunDir
 
 
 def main(args) -> int:
-    """``dreamer-sac eval RUN_OR_CHECKPOINT --scenarios {train,test,long} [--seeds A-B] [--map CC]
+    """``dreamer-sac eval RUN_OR_CHECKPOINT --scenarios {train,test,val,long} [--best] [--seeds A-B] [--map CC]
     [--traffic-density D] [--set env.KEY=VALUE ...] [--episodes N] [--video] [--name NAME] [--stochastic]``."""
     threads = getattr(args, "threads", None)
     if threads is not None and threads < 1:
         raise ConfigError(f"--threads {threads}: must be at least 1")
-    cfg, agent, step, run_dir = load_agent(args.path, device=args.device)
+    path = Path(args.path)
+    if getattr(args, "best", False):
+        if not RunDir(path).config.exists():
+            raise ConfigError(f"--best {path}: give the run directory (it holds {RunDir.CONFIG} and {RunDir.BEST}/)")
+        path = RunDir(path).best
+        if not path.is_dir():
+            raise ConfigError(f"--best: {args.path} has no {RunDir.BEST}/ checkpoint; it is written by training "
+                              f"with train.val_every > 0 (model selection on the val scenarios)")
+    from_best = path.name == RunDir.BEST or path.parent.name == RunDir.BEST
+    cfg, agent, step, run_dir = load_agent(path, device=args.device)
     task = make_eval_task(cfg.env, args.scenarios, seeds=args.seeds, map=args.map,
                           traffic_density=args.traffic_density, sets=args.set, name=args.name)
     # the simulator runs in its own worker and steps between two actions, so acting may use the
@@ -26,12 +37,12 @@ def main(args) -> int:
     torch.set_num_threads(threads or cfg.train.resolved_threads)
     out = RunDir(args.out if args.out else run_dir)
     stochastic = bool(getattr(args, "stochastic", False))
-    label = f"{task.label}_stochastic" if stochastic else task.label
+    label = task.label + ("_stochastic" if stochastic else "") + ("_best" if from_best else "")
     video = out.eval_video(label) if args.video else None
     res = evaluate(agent, task, args.episodes, video_path=video, timeout=cfg.train.env_timeout,
                    worker_name=f"eval-{label}", explore=stochastic)
     summary = res["summary"]
-    result = {"path": str(args.path), "algo": cfg.algo, "preset": cfg.preset, "seed": cfg.seed, "step": step,
+    result = {"path": str(path), "algo": cfg.algo, "preset": cfg.preset, "seed": cfg.seed, "step": step,
               "scenarios": task.label, "policy": "stochastic" if stochastic else "deterministic", "task": res["task"],
               "seconds": res["seconds"], "summary": summary, "episodes": res["episodes"]}
     atomic_write_json(out.eval_json(label), json_safe(result))

@@ -9,11 +9,12 @@ from typing import Any, Dict, Mapping, Optional, Tuple
 
 from dreamer_sac.envs.kinds import EnvKinds, declared_reward_parts
 
-# Scenario sets: a scenario index is a MetaDrive map seed. The three ranges never overlap, and the
+# Scenario sets: a scenario index is a MetaDrive map seed. The four ranges never overlap, and the
 # `long` set uses a different block sequence, so no map is shared between sets (tested).
 SCENARIO_SETS: Dict[str, Tuple[int, int]] = {
     "train": (0, 10),  # the paper's 10 training scenarios
     "test": (1000, 50),  # 50 distinct held-out scenarios
+    "val": (500, 20),  # 20 more held-out scenarios that choose a policy (train.val_every), never score it
     "long": (2000, 50),  # 50 unseen scenarios on a ~3x longer road (generalisation table)
 }
 
@@ -111,7 +112,7 @@ class ScenarioSet:
 
 
 def as_scenario_set(scenarios) -> ScenarioSet:
-    """A set name (``train``/``test``/``long``) or a :class:`ScenarioSet` -> ScenarioSet."""
+    """A set name (``train``/``test``/``val``/``long``) or a :class:`ScenarioSet` -> ScenarioSet."""
     if isinstance(scenarios, ScenarioSet):
         return scenarios
     if isinstance(scenarios, str) and scenarios in SCENARIO_SETS:

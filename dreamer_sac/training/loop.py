@@ -41,6 +41,7 @@ from dreamer_sac.training.evaluation import EpisodeStats, evaluate_policy, summa
 from dreamer_sac.utils.guards import NonFiniteError
 from dreamer_sac.training.logger import Logger
 from dreamer_sac.training.schedule import ConfigSchedule, ScheduleEntry
+from dreamer_sac.training.selection import Selection
 from dreamer_sac.utils.atomic import atomic_write_json, json_safe
 from dreamer_sac.utils import timing
 from dreamer_sac.utils.rundir import RunDir
@@ -156,7 +157,8 @@ class Trainer:
             self._close_open_episode()
         # on-policy agents learn from their own actions only: no random prefill for them
         self.prefill = 0 if agent.on_policy else tcfg.prefill
-        self._eval_worker: Optional[EnvWorker] = None
+        self._eval_workers: Dict[str, EnvWorker] = {}  # scenario set -> its evaluation worker, kept
+        self.selection = self._load_selection(resume)
         self._train_env = None
         self._pbar = None
         self._acc = _MeanAccumulator()
@@ -185,6 +187,7 @@ class Trainer:
                     self._episode.prev_action = step.action.astype(np.float32)
                 self._log_progress()
                 self._evaluate_due()
+                self._validate_due()
                 self._checkpoint_due()
         except NonFiniteError as exc:
             path = self._checkpoint()
@@ -299,6 +302,11 @@ class Trainer:
         if tcfg.eval_every and step % tcfg.eval_every == 0 and step < tcfg.total_steps:
             self.logger.log(step, self.evaluate(tcfg.eval_episodes), "eval")
 
+    def _validate_due(self) -> None:
+        step, tcfg = self.counters["step"], self.tcfg
+        if tcfg.val_every and step >= tcfg.val_from and step % tcfg.val_every == 0 and step < tcfg.total_steps:
+            self._validate()
+
     def _checkpoint_due(self) -> None:
         if self.tcfg.checkpoint_every and self.counters["step"] % self.tcfg.checkpoint_every == 0:
             self._checkpoint()
@@ -314,15 +322,20 @@ class Trainer:
         self._checkpoint()
         self._train_env.close()
         final_episodes = tcfg.eval_episodes if tcfg.final_eval_episodes is None else tcfg.final_eval_episodes
+        if tcfg.val_every and counters["step"] >= tcfg.val_from:
+            self._validate()  # the final policy is a candidate too
         final = self.evaluate(final_episodes) if final_episodes > 0 else {}
         if final:
             self.logger.log(counters["step"], final, "eval")
+        best = self._evaluate_best(final, final_episodes) if tcfg.val_every else {}
         from dreamer_sac.utils.machine import machine_description
 
         result = {"stop_reason": stop_reason, "counters": dict(counters), "final_eval": final,
                   "machine": machine_description(), "algo": self.config.get("algo"),
                   "preset": self.config.get("preset"), "seed": self.seed,
                   "precision": getattr(self.agent, "precision", "fp32"), "precision_requested": tcfg.precision}
+        if tcfg.val_every:
+            result.update(best_step=self.selection.best_step, best_val=self.selection.best, best_eval=best)
         if self.schedule is not None and (self.schedule.applied or self.schedule.pending):
             result["schedule"] = {"applied": [{"step": s, "entry": e} for s, e in self.schedule.applied],
                                   "pending": [str(e) for e in self.schedule.pending]}
@@ -363,10 +376,19 @@ class Trainer:
             return EnvWorker(factory, timeout=self.tcfg.env_timeout, name="train-env")
         return LocalEnv(factory)
 
-    def _eval_env(self) -> EnvWorker:
-        if self._eval_worker is None:
-            self._eval_worker = EnvWorker(self.make_env("test"), timeout=self.tcfg.env_timeout, name="eval-env")
-        return self._eval_worker
+    def _eval_env(self, scenarios: str = "test") -> EnvWorker:
+        """The evaluation worker of a scenario set, started once and kept (a simulator that dies
+        while starting, as MetaDrive rarely does, is started once more)."""
+        if scenarios not in self._eval_workers:
+            factory, name = self.make_env(scenarios), f"eval-{scenarios}-env"
+            try:
+                worker = EnvWorker(factory, timeout=self.tcfg.env_timeout, name=name)
+            except WorkerError as exc:
+                self.counters["worker_restarts"] += 1
+                print(f"[dreamer-sac] evaluation worker failed to start ({exc}); starting it again", flush=True)
+                worker = EnvWorker(factory, timeout=self.tcfg.env_timeout, name=name)
+            self._eval_workers[scenarios] = worker
+        return self._eval_workers[scenarios]
 
     def _restart_train_env(self, error: Exception):
         self.counters["worker_restarts"] += 1
@@ -384,27 +406,65 @@ class Trainer:
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, episodes: int, scenarios: str = "test", video_path: Optional[Path] = None) -> Dict[str, float]:
-        """Deterministic policy on ``episodes`` scenarios of the set, in a worker process. A worker
-        that dies or hangs is restarted and the evaluation repeated once (counted in the logs)."""
-        worker = self._eval_env() if scenarios == "test" else EnvWorker(self.make_env(scenarios),
-                                                                       timeout=self.tcfg.env_timeout, name="eval-env")
+        """Deterministic policy on ``episodes`` scenarios of the set, in a worker process (kept for
+        the next evaluation of the set). A worker that dies or hangs is restarted and the evaluation
+        repeated once (counted in the logs)."""
+        worker = self._eval_env(scenarios)
+
         def run():
             return evaluate_policy(self.agent, worker, episodes, SCENARIO_SETS[scenarios][1], video_path=video_path,
                                    reward_parts=self.replay.reward_parts)
 
         try:
-            try:
-                stats = run()
-            except WorkerError as exc:
-                self.counters["worker_restarts"] += 1
-                print(f"[dreamer-sac] evaluation worker failed ({exc}); restarting it and repeating the evaluation",
-                      flush=True)
-                worker.restart()
-                stats = run()
-        finally:
-            if scenarios != "test":
-                worker.close()
+            stats = run()
+        except WorkerError as exc:
+            self.counters["worker_restarts"] += 1
+            print(f"[dreamer-sac] evaluation worker failed ({exc}); restarting it and repeating the evaluation",
+                  flush=True)
+            worker.restart()
+            stats = run()
         return summarize_episodes(stats)
+
+    # ------------------------------------------------------------------ model selection (train.val_every)
+    def _load_selection(self, resume: Optional[ResumeState]) -> Selection:
+        """A fresh selection, or on resume the run's own up to the resumed step (selection.py)."""
+        if resume is None or not self.files.selection.is_file():
+            return Selection()
+        import json
+
+        saved = Selection.from_dict(json.loads(self.files.selection.read_text()))
+        ckpt = latest_checkpoint(self.files.best) if self.files.best.is_dir() else None
+        saved_step = None if ckpt is None else int(load_checkpoint(ckpt, None, None, strict=False)["step"])
+        return saved.rewound(resume.step, saved_step)
+
+    def _validate(self) -> None:
+        """The current policy on ``val_episodes`` scenarios of the ``val`` set; a new best is saved
+        as RUN/best/ (weights and extra state, no optimiser: it is for evaluation, not resuming)."""
+        step, tcfg = self.counters["step"], self.tcfg
+        if self.selection.validated(step):
+            return
+        metrics = self.evaluate(tcfg.val_episodes, scenarios="val")
+        self.logger.log(step, metrics, "val")
+        if self.selection.add(step, metrics):
+            save_checkpoint(self.files.best, step, {"agent": self.agent}, None, self.agent.extra_state(),
+                            {"counters": dict(self.counters), "config": self.config, "val": metrics}, keep=1,
+                            include_rng=False)
+        atomic_write_json(self.files.selection, json_safe(self.selection.to_dict("val", tcfg.val_episodes)))
+
+    def _evaluate_best(self, final: Dict[str, float], episodes: int) -> Dict[str, float]:
+        """The test evaluation of the best validated policy: the final one's when it is the best,
+        else the best's weights are loaded (after the final checkpoint, so nothing is lost)."""
+        best_step = self.selection.best_step
+        if best_step is None or episodes <= 0:
+            return {}
+        if best_step == self.counters["step"]:
+            return dict(final)
+        loaded = load_checkpoint(latest_checkpoint(self.files.best), {"agent": self.agent}, None, strict=False)
+        self.agent.load_extra_state(loaded["extra_tensors"])
+        best = self.evaluate(episodes)
+        self.logger.log(self.counters["step"], {"best_step": best_step, **{f"best/{k}": v for k, v in best.items()}},
+                        "eval")
+        return best
 
     # ------------------------------------------------------------------ learning
     def _learn(self, step: int, acc: _MeanAccumulator) -> float:
@@ -444,9 +504,9 @@ class Trainer:
         return metrics
 
     def close(self) -> None:
-        if self._eval_worker is not None:
-            self._eval_worker.close()
-            self._eval_worker = None
+        for worker in self._eval_workers.values():
+            worker.close()
+        self._eval_workers = {}
         if self._train_env is not None:
             self._train_env.close()
             self._train_env = None

@@ -75,7 +75,7 @@ def load_agent(path, device: Optional[str] = None):
             ckpt = resolve_checkpoint(path)
         except CheckpointError as exc:
             raise ConfigError(str(exc)) from None
-        run_dir = ckpt.parent.parent if ckpt.parent.name == RunDir.CHECKPOINTS else ckpt.parent
+        run_dir = ckpt.parent.parent if ckpt.parent.name in (RunDir.CHECKPOINTS, RunDir.BEST) else ckpt.parent
     probe = load_checkpoint(ckpt, None, None, strict=False)
     cfg = config_from_dict(probe["state"]["config"])
     if device:

@@ -6,6 +6,8 @@
     RUN/tb/                      TensorBoard events (same names)
     RUN/checkpoints/ckpt_*/      safetensors weights + optimiser state + counters/RNG (latest -> newest)
     RUN/replay/                  the real replay, chunked (for --resume)
+    RUN/best/ckpt_*/             train.val_every: the policy with the best validation return (weights only)
+    RUN/selection.json           train.val_every: every validation and which one is best
     RUN/train_summary.json       counters and the final evaluation
     RUN/eval_<label>.json/.md    `dreamer-sac eval` results (.gif with --video)
     RUN/imagine_<label>.gif      `dreamer-sac imagine` (+ .json beside it)
@@ -28,10 +30,12 @@ class RunDir:
     CHECKPOINTS = "checkpoints"
     REPLAY = "replay"
     SUMMARY = "train_summary.json"
+    BEST = "best"
+    SELECTION = "selection.json"
     EVAL_PREFIX = "eval_"
     IMAGINE_PREFIX = "imagine_"
     # subdirectories that hold no run-level log (the report does not look inside them)
-    INTERNAL_DIRS = (CHECKPOINTS, REPLAY, TENSORBOARD)
+    INTERNAL_DIRS = (CHECKPOINTS, REPLAY, TENSORBOARD, BEST)
 
     def __init__(self, path: Union[str, Path, "RunDir"]):
         self.path = Path(path.path if isinstance(path, RunDir) else path)
@@ -70,6 +74,14 @@ class RunDir:
     @property
     def summary(self) -> Path:
         return self.path / self.SUMMARY
+
+    @property
+    def best(self) -> Path:
+        return self.path / self.BEST
+
+    @property
+    def selection(self) -> Path:
+        return self.path / self.SELECTION
 
     # ---- per-evaluation files
     def eval_json(self, label: str) -> Path:

@@ -442,10 +442,24 @@ def eval_file(run_dir: Path, ckpt: Path) -> Path:
     return RunDir(eval_target(run_dir, ckpt)).eval_json(EVAL_LABEL)
 
 
+def best_target(run_dir: Path) -> Path:
+    return run_dir / "evals" / RunDir.BEST
+
+
+def best_file(run_dir: Path) -> Path:
+    """``dreamer-sac eval RUN --best --out DIR`` writes DIR/eval_test_best.json."""
+    return RunDir(best_target(run_dir)).eval_json(f"{EVAL_LABEL}_best")
+
+
 def evaluation_jobs(runs: Sequence[Run], max_evals: int, episodes: int) -> List[Tuple[list, Path]]:
-    """``(command, output dir)`` for every chosen checkpoint of ``runs`` not evaluated yet."""
+    """``(command, output dir)`` for every chosen checkpoint of ``runs`` not evaluated yet, and for
+    the validation-selected policy (RUN/best/, train.val_every) where the run has one."""
     jobs = []
     for run in runs:
+        if RunDir(run.path).best.is_dir() and not best_file(run.path).exists():
+            jobs.append((cli("eval", str(run.path), "--best", "--scenarios", EVAL_LABEL, "--episodes", str(episodes),
+                             "--threads", str(EVAL_THREADS), "--out", str(best_target(run.path))),
+                         best_target(run.path)))
         for ckpt in chosen_checkpoints(run.path, max_evals):
             if not eval_file(run.path, ckpt).exists():
                 # two evaluations run at once (evaluate): one torch thread each, so that they and their
@@ -482,12 +496,16 @@ def build_evals(run: Run, max_evals: int, episodes: int) -> dict:
     chosen = chosen_checkpoints(run.path, max_evals)
     points = [p for p in (checkpoint_point(run.path, c) for c in chosen) if p is not None]
     complete = bool(points) and points[-1]["checkpoint"] == chosen[-1].name
+    selected = selected_point(run.path)
+    if RunDir(run.path).best.is_dir() and selected is None:
+        complete = False  # the selected policy is what the run reports: not complete before it is evaluated
     c = summary.get("counters") or {}
     return {"run": run.name, "algo": run.algo, "seed": run.seed, "preset": cfg.get("preset"),
             "stop_reason": summary.get("stop_reason"),
             "counters": {k: c.get(k) for k in ("step", "wall_time", "updates", "episodes")},
             "checkpoints": len(checkpoints(run.path)), "max_evals": max_evals, "episodes": episodes,
             "chosen": [ckpt.name for ckpt in chosen], "complete": complete, "points": points,
+            "selected": selected, "selection": _read_json(RunDir(run.path).selection),
             "time_per_phase_s": phase_times(run.path)}
 
 
@@ -541,6 +559,24 @@ def checkpoint_point(run_dir: Path, ckpt: Path) -> Optional[dict]:
             "episodes": ev["summary"].get("episodes"), **{k: ev["summary"].get(k) for k in POINT_KEYS}}
 
 
+def selected_point(run_dir: Path) -> Optional[dict]:
+    """The validation-selected policy's point (as :func:`checkpoint_point`; its counters are those
+    of the step it was selected at, wall time included); None without one or before its evaluation."""
+    best = RunDir(run_dir).best
+    path = best_file(run_dir)
+    if not best.is_dir() or not path.is_file():
+        return None
+    from dreamer_sac.training.checkpoint import latest_checkpoint
+
+    ckpt = latest_checkpoint(best)
+    counters = _find_counters(json.loads((ckpt / STATE_FILE).read_text()))
+    ev = json.loads(path.read_text())
+    wall = counters.get("wall_time")
+    return {"checkpoint": f"{RunDir.BEST}/{ckpt.name}", "step": ev["step"], "wall_time_s": wall,
+            "minutes": None if wall is None else wall / 60.0, "updates": counters.get("updates"),
+            "episodes": ev["summary"].get("episodes"), **{k: ev["summary"].get(k) for k in POINT_KEYS}}
+
+
 def collect_run(run: Run) -> dict:
     """One run's entry of learning.json, from its files (``.evals.json``, ``.train.json``) alone: the
     evaluated checkpoints, the last one's evaluation (``final``; None until the last chosen checkpoint
@@ -550,7 +586,8 @@ def collect_run(run: Run) -> dict:
     if ev is not None and ev.get("stop_reason") in FINISHED:
         state, why = "done", files_state(run)[1]
         points = list(ev.get("points") or [])
-        final = points[-1] if points and ev.get("complete") else None
+        # what the run reports: its validation-selected policy (train.val_every), else its last checkpoint
+        final = (ev.get("selected") or points[-1]) if points and ev.get("complete") else None
     else:
         state, why = train_state(run.path)
         if state == "done":
@@ -560,7 +597,8 @@ def collect_run(run: Run) -> dict:
         ev, points, final = {}, [], None  # an .evals.json of an unfinished training says nothing
     return {"run": run.name, "seed": run.seed, "preset": ev.get("preset"), "state": state, "state_why": why,
             "checkpoints": ev.get("checkpoints"), "evaluated": len(points), "to_evaluate": len(ev.get("chosen") or []),
-            "points": points, "final": final, "minutes_to_200": screen.minutes_to(points, THRESHOLD),
+            "points": points, "final": final, "selected": bool(ev.get("selected")),
+            "last": points[-1] if points else None, "minutes_to_200": screen.minutes_to(points, THRESHOLD),
             "time_per_phase_s": ev.get("time_per_phase_s") or {}, "evaluation": ev.get("evaluation"),
             "training": rec}
 
@@ -633,7 +671,9 @@ def summary_markdown(result: dict) -> str:
     minutes = result["minutes"]
     lines = [f"# Learning benchmark: `cpu` preset, {minutes:g} minutes of training wall time per run", "",
              f"Machine: {result['machine']}. Deterministic policy on the {result['episodes']} test scenarios; "
-             f"the last checkpoint of each run (at its wall budget) gives its numbers; minutes to {THRESHOLD:g}: training wall "
+             f"the last checkpoint of each run (at its wall budget) gives its numbers, or, for a run trained with "
+             f"`train.val_every`, the policy its validations on the `val` scenarios selected (step and wall minutes "
+             f"are then the selected policy's; the validations are inside the wall time); minutes to {THRESHOLD:g}: training wall "
              f"time of the first evaluated checkpoint reaching it (at most {result['max_evals']} evenly spaced checkpoints "
              f"evaluated per run). Evaluation is not counted in the wall time.", ""]
     for algo, folder in (result.get("reference") or {}).items():

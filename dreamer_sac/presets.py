@@ -88,6 +88,13 @@ PRESETS: Dict[str, Dict[str, Any]] = {
         "train": {"total_steps": 40_000, "prefill": 1_000, "train_ratio": 0.25, "batch_size": 16, "seq_len": 16,
                   "eval_every": 5_000, "eval_episodes": 10, "final_eval_episodes": 50, "checkpoint_every": 2_500,
                   "log_every": 250,
+                  # issue 12 (2026-12-17): a quarter of each world-model batch's segments around a
+                  # terminated transition (arrival +10 reaches the heads: at 30k env steps 254.1 / 65%
+                  # arrivals against 206.5 / 2% and 208.7 / 22%), and model selection on the val maps:
+                  # the policy swings within ~1,500 env steps late in a run, and the validated best of
+                  # 3 seeds gave 291.8 / 82% arrivals on test against the last checkpoint's 246.5 / 32%
+                  # (benchmarks/results/learning_cpu/selection_posthoc.md)
+                  "terminal_fraction": 0.25, "val_every": 3_000, "val_from": 15_000, "val_episodes": 20,
                   # the update is ~85% of an env step here: stepping the simulator first and giving the
                   # update both cores beats overlapping them (1.2-1.4x env steps/s; docs/performance.md)
                   "overlap_env": False},

@@ -467,3 +467,32 @@ def test_reference_flag_errors(tmp_path):
             learning.parse_reference([spec], ALGOS, out)
     with pytest.raises(SystemExit, match="sac is named twice"):
         learning.parse_reference([f"sac={tmp_path}", f"sac={tmp_path}"], ALGOS, out)
+
+
+def test_a_run_with_model_selection_reports_its_selected_policy(tmp_path):
+    """A run trained with train.val_every (RUN/best/): its best is evaluated with `eval --best`, the
+    run is complete only once that evaluation exists, and its reported numbers (``final``, hence
+    summary.json) are the selected policy's, at the step and wall time it was selected."""
+    run = learning.plan_runs(tmp_path, ALGOS, [0])[0]
+    fake_run(run.path, "dreamer-sac", 0, [(1500, 600.0, eval_summary(150.0)), (3000, 1800.0, eval_summary(250.0)),
+                                          (4500, 3600.0, eval_summary(180.0))])
+    save_checkpoint(RunDir(run.path).best, 3000, {}, state={
+        "counters": {"step": 3000, "updates": 750, "episodes": 1, "wall_time": 1810.0},
+        "config": {"algo": "dreamer-sac", "seed": 0}}, keep=1, include_rng=False)
+    jobs = learning.evaluation_jobs([run], 10, 50)
+    assert [t for _, t in jobs] == [run.path / "evals" / "best"]
+    cmd = jobs[0][0]
+    assert cmd[cmd.index("eval") + 1:cmd.index("eval") + 3] == [str(run.path), "--best"]
+    assert not learning.build_evals(run, 10, 50)["complete"], "not complete before the selected policy is evaluated"
+    target = RunDir(run.path / "evals" / "best")
+    target.path.mkdir(parents=True)
+    target.eval_json("test_best").write_text(json.dumps({"step": 3000, "summary": eval_summary(260.0, 0.8)}))
+    assert learning.evaluation_jobs([run], 10, 50) == []
+    doc = learning.build_evals(run, 10, 50)
+    assert doc["complete"] and doc["selected"]["step"] == 3000 and doc["selected"]["checkpoint"] == "best/ckpt_000003000"
+    assert doc["selected"]["minutes"] == pytest.approx(1810.0 / 60)
+    run.evals.write_text(json.dumps(doc))
+    fake_record(run)
+    entry = learning.collect_run(run)
+    assert entry["selected"] and entry["final"]["return_mean"] == 260.0 and entry["final"]["success_rate"] == 0.8
+    assert entry["last"]["return_mean"] == 180.0 and entry["minutes_to_200"] == pytest.approx(30.0)

@@ -113,5 +113,8 @@ register(AlgoSpec("dreamer-sac", _dreamer_sac, "SAC on world-model latents, real
                   world_model=True, live_keys=("dreamer_sac.real_nstep", "dreamer_sac.horizon", "sac.tau")))
 register(AlgoSpec("dreamerv3", _dreamerv3, "DreamerV3 actor-critic on the same world model", world_model=True))
 register(AlgoSpec("sac", _sac, "model-free SAC on the same encoder",
-                  presets={"cpu": {"train": {"train_ratio": 0.25}, "sac_baseline": {"batch_size": 128}}}))
+                  # SAC steps ~2.2x faster than Dreamer-SAC on 2 cores: validating every 6,000 env steps from
+                  # 30,000 on spaces its validations about as far apart in wall time (~4 min, from ~20 min)
+                  presets={"cpu": {"train": {"train_ratio": 0.25, "val_every": 6_000, "val_from": 30_000},
+                                   "sac_baseline": {"batch_size": 128}}}))
 register(AlgoSpec("ppo", _ppo, "PPO on the same encoder"))

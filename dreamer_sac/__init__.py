@@ -76,7 +76,8 @@ class LoadedRun(NamedTuple):
 
 
 def load(path, device: Optional[str] = None) -> LoadedRun:
-    """Load a run directory (its newest checkpoint) or one checkpoint directory, in eval mode.
+    """Load a run directory (its newest checkpoint), ``RUN/best`` (the validation-selected policy of
+    a run trained with ``train.val_every``) or one checkpoint directory, in eval mode.
     Loading never executes code from the files; a missing or corrupt checkpoint raises
     :class:`~dreamer_sac.config.ConfigError` / ``CheckpointError`` naming the file."""
     from dreamer_sac.training.run import load_agent
@@ -123,7 +124,8 @@ def train(config: "Config", run_dir, minutes: Optional[float] = None, progress: 
     """Train ``config`` in this process, writing the run directory as ``dreamer-sac train --out``
     does (config.json, metrics.jsonl, checkpoints/, replay/, train_summary.json). Returns the
     summary: ``counters``, ``final_eval`` (test metrics; empty when ``train.final_eval_episodes=0``),
-    ``stop_reason``. Load the result with :func:`load`."""
+    ``stop_reason``; with ``train.val_every`` also ``best_step``, ``best_val`` and ``best_eval`` (the
+    validation-selected policy, saved as ``RUN/best``). Load the result with :func:`load`."""
     from dreamer_sac.agents import make_agent
     from dreamer_sac.envs.config import check_metadrive_options
     from dreamer_sac.training.loop import build_trainer

@@ -80,6 +80,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--best", action="store_true",
                    help="evaluate the run's validation-selected policy (RUN/best/, from train.val_every) instead of "
                         "its newest checkpoint; the output files get the suffix _best")
+    p.add_argument("--selected", action="store_true",
+                   help="evaluate the policy the run reports: RUN/best/ where it was trained with train.val_every, "
+                        "else its newest checkpoint (files named as without the flag; the JSON's checkpoint_kind says "
+                        "which); `dreamer-sac experiment` evaluates this way")
     p.add_argument("--out", default=None, help="where to write eval JSON/markdown (default: the run directory)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads for acting (default: the run's train.threads rule; give 1 when several "

@@ -158,6 +158,24 @@ def test_eval_best_without_selection_is_one_clear_error(tmp_path, capsys, select
     assert "train.val_every > 0" in capsys.readouterr().err
 
 
+def test_eval_selected_is_the_reported_policy_under_the_plain_file_name(tmp_path, capsys, selected_run):
+    """`dreamer-sac experiment` evaluates with --selected: RUN/best where the run selected, else the
+    newest checkpoint; the plain eval_<set>.json names it and checkpoint_kind says which."""
+    out = tmp_path / "sel_out"
+    assert cli_main(["eval", str(selected_run), "--selected", "--episodes", "2", "--out", str(out)]) == 0
+    result = json.loads((out / "eval_test.json").read_text())
+    summary = json.loads((selected_run / "train_summary.json").read_text())
+    assert result["checkpoint_kind"] == "best" and result["step"] == 36
+    assert result["summary"]["return_mean"] == pytest.approx(summary["best_eval"]["return_mean"], abs=1e-9)
+    plain = tmp_path / "plain"
+    assert _train(plain, ["train.val_every=0"]) == 0
+    assert cli_main(["eval", str(plain), "--selected", "--episodes", "2"]) == 0
+    result = json.loads((plain / "eval_test.json").read_text())
+    assert result["checkpoint_kind"] == "latest" and result["step"] == STEPS
+    assert cli_main(["eval", str(plain), "--selected", "--best"]) == 2
+    assert "give one" in capsys.readouterr().err
+
+
 def test_bad_selection_config_is_a_config_error(tmp_path, capsys):
     assert _train(tmp_path / "r", ["train.val_every=-1"]) == 2
     assert "train.val_every" in capsys.readouterr().err

@@ -21,7 +21,16 @@ def main(args) -> int:
     if threads is not None and threads < 1:
         raise ConfigError(f"--threads {threads}: must be at least 1")
     path = Path(args.path)
-    if getattr(args, "best", False):
+    selected = bool(getattr(args, "selected", False))
+    if selected and getattr(args, "best", False):
+        raise ConfigError("--best and --selected: give one (--selected falls back to the newest checkpoint)")
+    if selected:
+        if not RunDir(path).config.exists():
+            raise ConfigError(f"--selected {path}: give the run directory (it holds {RunDir.CONFIG})")
+        # the policy the run reports: its validation-selected one where it has one, else its newest
+        policy = "best" if RunDir(path).best.is_dir() else "latest"
+        path = RunDir(path).best if policy == "best" else path
+    elif getattr(args, "best", False):
         if not RunDir(path).config.exists():
             raise ConfigError(f"--best {path}: give the run directory (it holds {RunDir.CONFIG} and {RunDir.BEST}/)")
         path = RunDir(path).best
@@ -29,6 +38,7 @@ def main(args) -> int:
             raise ConfigError(f"--best: {args.path} has no {RunDir.BEST}/ checkpoint; it is written by training "
                               f"with train.val_every > 0 (model selection on the val scenarios)")
     from_best = path.name == RunDir.BEST or path.parent.name == RunDir.BEST
+    checkpoint_kind = "best" if from_best else "latest"
     cfg, agent, step, run_dir = load_agent(path, device=args.device)
     task = make_eval_task(cfg.env, args.scenarios, seeds=args.seeds, map=args.map,
                           traffic_density=args.traffic_density, sets=args.set, name=args.name)
@@ -37,12 +47,14 @@ def main(args) -> int:
     torch.set_num_threads(threads or cfg.train.resolved_threads)
     out = RunDir(args.out if args.out else run_dir)
     stochastic = bool(getattr(args, "stochastic", False))
-    label = task.label + ("_stochastic" if stochastic else "") + ("_best" if from_best else "")
+    # --selected names its files as the plain evaluation does: they hold what the run reports
+    label = task.label + ("_stochastic" if stochastic else "") + ("_best" if from_best and not selected else "")
     video = out.eval_video(label) if args.video else None
     res = evaluate(agent, task, args.episodes, video_path=video, timeout=cfg.train.env_timeout,
                    worker_name=f"eval-{label}", explore=stochastic)
     summary = res["summary"]
-    result = {"path": str(path), "algo": cfg.algo, "preset": cfg.preset, "seed": cfg.seed, "step": step,
+    result = {"path": str(path), "checkpoint_kind": checkpoint_kind, "algo": cfg.algo, "preset": cfg.preset,
+              "seed": cfg.seed, "step": step,
               "scenarios": task.label, "policy": "stochastic" if stochastic else "deterministic", "task": res["task"],
               "seconds": res["seconds"], "summary": summary, "episodes": res["episodes"]}
     atomic_write_json(out.eval_json(label), json_safe(result))

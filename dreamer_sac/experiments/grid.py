@@ -192,7 +192,8 @@ def plan(spec: GridSpec, out_dir: Path, opts: GridOptions) -> Tuple[List[Cell], 
             for scenarios in eval_sets:
                 video = ["--video"] if (seed == 0 and scenarios == spec.eval_sets[0]) else []
                 commands.append((f"eval_{scenarios}", cli_prefix() + [
-                    "eval", str(run_dir), "--scenarios", scenarios, "--episodes", str(episodes[cell.name])]
+                    "eval", str(run_dir), "--selected", "--scenarios", scenarios, "--episodes",
+                    str(episodes[cell.name])]
                     + video + device))
             expected = [RunDir.SUMMARY] + [RunDir(run_dir).eval_json(s).name for s in spec.eval_sets]
             tasks.append(RunTask(key, cell.name, seed, str(run_dir), str(log_dir), action, commands, expected))

@@ -222,3 +222,23 @@ def test_wall_time_axis_interpolates_from_periodic_lines(tmp_path):
     run = collect(tmp_path).runs[0]
     # wall_time = 0.6 s per step -> 500 steps = 300 s = 5 min
     np.testing.assert_allclose(run.wall_minutes(np.array([250.0, 500.0, 1000.0])), [2.5, 5.0, 10.0])
+
+
+def test_best_and_sampled_evaluations_do_not_replace_the_plain_one(tmp_path):
+    """eval_test_best.json and eval_test_stochastic.json hold the test scenarios too: the report keeps
+    each under its file's label, so the `test` table is eval_test.json's and says which checkpoint."""
+    run = tmp_path / "demo" / "dreamer-sac"
+    make_run(run, evals={"test": {"return_mean": 42.5}})
+    full = {"episodes": 50.0, "return_mean": 0.0, "success_rate": 0.0, "collision_per_km": 0.0,
+            "out_of_road_per_km": 0.0, "avg_speed_kmh": 0.0, "avg_distance_m": 0.0, "max_distance_m": 0.0}
+    for label, ret, extra in (("test_best", 99.5, {"checkpoint_kind": "best"}),
+                              ("test_stochastic", 7.5, {"policy": "stochastic"})):
+        (run / f"eval_{label}.json").write_text(json.dumps({"scenarios": "test", "algo": "dreamer-sac", **extra,
+                                                             "summary": {**full, "return_mean": ret}}))
+    logs = collect(tmp_path / "demo")
+    assert sorted(logs.runs[0].evals) == ["test", "test_best", "test_stochastic"]
+    assert logs.runs[0].evals["test"]["summary"]["return_mean"] == 42.5
+    text = write_report(tmp_path / "demo")[0].read_text()
+    assert "### `test` scenarios (deterministic policy; newest checkpoint)" in text
+    assert "### `test` scenarios (deterministic policy; validation-selected checkpoint (RUN/best); file `eval_test_best.json`)" in text
+    assert "### `test` scenarios (sampled policy; newest checkpoint; file `eval_test_stochastic.json`)" in text

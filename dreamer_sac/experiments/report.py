@@ -196,7 +196,14 @@ class Report:
                 episodes = int(np.nansum(_eval_values(gruns, scenarios, "episodes")))
                 rows.append([group, len(gruns), episodes] + [fmt_ci(*_ci_of(_eval_values(gruns, scenarios, k)), d)
                                                              for k, _title, d in EVAL_COLUMNS])
-            self.add(f"### `{scenarios}` scenarios (deterministic policy)")
+            first = runs[0].evals[scenarios]
+            policy = "sampled policy" if first.get("policy") == "stochastic" else "deterministic policy"
+            kinds = sorted({str(r.evals[scenarios].get("checkpoint_kind", "latest")) for r in runs})
+            which = {"best": "validation-selected checkpoint (RUN/best)", "latest": "newest checkpoint"}
+            self.add(f"### `{first.get('scenarios') or scenarios}` scenarios ({policy}; "
+                     + " / ".join(which.get(k, k) for k in kinds) + (f"; file `eval_{scenarios}.json`)"
+                                                                    if first.get("scenarios", scenarios) != scenarios
+                                                                    else ")"))
             task = next((r.evals[scenarios].get("task") for r in runs if r.evals[scenarios].get("task")), None)
             if task:
                 self.add(f"Road `{task.get('map')}`, map seeds {task['seeds'][0]}-{task['seeds'][1]}, traffic density "

@@ -140,7 +140,9 @@ def load_run(path: Path, root: Path) -> Optional[RunLog]:
     for p in run.eval_jsons():
         data = _read_json(p)
         if data is not None and isinstance(data.get("summary"), dict):
-            evals[str(data.get("scenarios") or RunDir.eval_label(p))] = data
+            # keyed by the file's label: eval_test_best.json / eval_test_stochastic.json hold the same
+            # scenarios as eval_test.json and must not replace it
+            evals[RunDir.eval_label(p)] = data
     return RunLog(path=path, rel=_rel(path, root), config=config, metrics=metrics,
                   summary=_read_json(run.summary), evals=evals, gifs=run.eval_videos(),
                   imaginations=run.imagine_videos())

@@ -707,7 +707,8 @@ def summary_markdown(result: dict) -> str:
                 lines.append(f"| {algo} | {seed} | | | | ({status}) | | | | | {trained} | {load} | "
                              f"{_f(rec.get('cpu_per_wall'), '{:.2f}')} | {commit} |")
                 continue
-            lines.append(f"| {algo} | {seed} | {f['step']:,} | {_f(f['updates'], '{:,}')} | {_f(f['minutes'])} | "
+            sel = " (selected)" if e.get("selected") else ""
+            lines.append(f"| {algo} | {seed} | {f['step']:,}{sel} | {_f(f['updates'], '{:,}')} | {_f(f['minutes'])} | "
                          f"{f['return_mean']:.1f} ± {_f(f['return_std'])} | {_pct(f['success_rate'])} | "
                          f"{_pct(f.get('crash_rate'))} | {_pct(f['route_completion_mean'])} | "
                          f"{_f(e['minutes_to_200'])} | {trained} | {load} | {_f(rec.get('cpu_per_wall'), '{:.2f}')} | {commit} |")

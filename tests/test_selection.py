@@ -131,6 +131,9 @@ def test_best_checkpoint_holds_the_best_policy_and_eval_best_repeats_best_eval(s
     ckpt = latest_checkpoint(selected_run / "best")
     assert ckpt.name == "ckpt_000000036" and load_checkpoint(ckpt, None, None, strict=False)["step"] == 36
     assert json.loads((ckpt / "state.json").read_text())["optimizers"] == {}, "weights only: no optimiser state"
+    walls = [load_checkpoint(c, None, None, strict=False)["state"]["counters"]["wall_time"]
+             for c in (selected_run / "checkpoints" / "ckpt_000000024", ckpt, selected_run / "checkpoints" / "ckpt_000000048")]
+    assert walls[0] < walls[1] < walls[2], "the best's wall time is its own, not the previous checkpoint's"
     same_step = safetensors.torch.load_file(str(selected_run / "checkpoints" / "ckpt_000000036" / "model.safetensors"))
     best_weights = safetensors.torch.load_file(str(ckpt / "model.safetensors"))
     assert best_weights.keys() == same_step.keys()

@@ -446,6 +446,7 @@ class Trainer:
         metrics = self.evaluate(tcfg.val_episodes, scenarios="val")
         self.logger.log(step, metrics, "val")
         if self.selection.add(step, metrics):
+            self.counters["wall_time"] = time.perf_counter() - self._start_wall  # (else: the last checkpoint's)
             save_checkpoint(self.files.best, step, {"agent": self.agent}, None, self.agent.extra_state(),
                             {"counters": dict(self.counters), "config": self.config, "val": metrics}, keep=1,
                             include_rng=False)

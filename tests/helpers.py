@@ -74,3 +74,28 @@ def tiny_world_model_config():
 
     return WorldModelConfig(cnn_depth=4, mlp_units=32, mlp_layers=1, deter=32, stoch=4, classes=4, hidden=32,
                             reward_bins=31, decoder_proj="bottleneck")
+
+
+class Killed(BaseException):
+    """Stands in for SIGKILL: not an Exception, so nothing on the way up handles it."""
+
+
+def train_killed_after_checkpoint(monkeypatch, train, step: int) -> None:
+    """Run ``train()`` with the trainer dying (``Killed``) right after its checkpoint at env ``step``,
+    then restore the trainer, so that a ``--resume`` can follow."""
+    import pytest
+
+    from dreamer_sac.training import loop
+
+    original = loop.Trainer._checkpoint
+
+    def checkpoint_then_die(self):
+        path = original(self)
+        if self.counters["step"] == step:
+            raise Killed()
+        return path
+
+    monkeypatch.setattr(loop.Trainer, "_checkpoint", checkpoint_then_die)
+    with pytest.raises(Killed):
+        train()
+    monkeypatch.setattr(loop.Trainer, "_checkpoint", original)

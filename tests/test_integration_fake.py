@@ -15,8 +15,8 @@ import pytest
 
 from dreamer_sac.agents import registry
 from dreamer_sac.cli import main as cli_main
-from dreamer_sac.training import loop
 from dreamer_sac.training.logger import read_metrics
+from helpers import train_killed_after_checkpoint
 
 STEPS, PREFILL, CHECKPOINT, LOG = 48, 16, 24, 8
 SETS = ["env.kind=fake", "env.horizon=20", "train.async_env=false", "train.threads=1", "train.precision=fp32",
@@ -39,10 +39,6 @@ def _train(out: Path, algo: str) -> int:
     return cli_main(argv)
 
 
-class _Killed(BaseException):
-    """Stands in for SIGKILL: not an Exception, so nothing on the way up handles it."""
-
-
 @pytest.mark.parametrize("algo", registry.names())
 def test_trains_and_is_deterministic_on_the_fake_task(tmp_path, algo):
     runs = [tmp_path / "a", tmp_path / "b"]
@@ -61,18 +57,7 @@ def test_trains_and_is_deterministic_on_the_fake_task(tmp_path, algo):
 @pytest.mark.parametrize("algo", registry.names())
 def test_killed_after_a_checkpoint_resumes_to_the_end_and_evaluates(tmp_path, algo, monkeypatch):
     out = tmp_path / "run"
-    original = loop.Trainer._checkpoint
-
-    def checkpoint_then_die(self):
-        path = original(self)
-        if self.counters["step"] == CHECKPOINT:
-            raise _Killed()
-        return path
-
-    monkeypatch.setattr(loop.Trainer, "_checkpoint", checkpoint_then_die)
-    with pytest.raises(_Killed):
-        _train(out, algo)
-    monkeypatch.setattr(loop.Trainer, "_checkpoint", original)
+    train_killed_after_checkpoint(monkeypatch, lambda: _train(out, algo), CHECKPOINT)
     assert not (out / "train_summary.json").exists()
     assert (out / "checkpoints" / "latest").read_text().strip().endswith(str(CHECKPOINT))
 

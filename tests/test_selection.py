@@ -18,6 +18,7 @@ from dreamer_sac.training import loop
 from dreamer_sac.training.checkpoint import latest_checkpoint, load_checkpoint
 from dreamer_sac.training.logger import read_metrics
 from dreamer_sac.training.selection import Selection
+from helpers import train_killed_after_checkpoint
 
 
 def _m(ret: float, success: float = 0.0) -> dict:
@@ -85,10 +86,6 @@ def _train(out: Path, extra=()) -> int:
     for s in SETS + list(extra):
         argv += ["--set", s]
     return cli_main(argv)
-
-
-class _Killed(BaseException):
-    """Stands in for SIGKILL."""
 
 
 # validation returns scripted per step, so the best (step 36) is neither the first nor the final policy
@@ -188,18 +185,7 @@ def test_bad_selection_config_is_a_config_error(tmp_path, capsys):
 
 def test_killed_run_resumes_its_selection_without_repeating_a_validation(tmp_path, monkeypatch):
     out = tmp_path / "run"
-    original = loop.Trainer._checkpoint
-
-    def checkpoint_then_die(self):
-        path = original(self)
-        if self.counters["step"] == CHECKPOINT:
-            raise _Killed()
-        return path
-
-    monkeypatch.setattr(loop.Trainer, "_checkpoint", checkpoint_then_die)
-    with pytest.raises(_Killed):
-        _train(out)
-    monkeypatch.setattr(loop.Trainer, "_checkpoint", original)
+    train_killed_after_checkpoint(monkeypatch, lambda: _train(out), CHECKPOINT)
     assert [e["step"] for e in json.loads((out / "selection.json").read_text())["history"]] == [24]
     assert cli_main(["train", "--resume", str(out), "--no-progress"]) == 0
     resumed = json.loads((out / "selection.json").read_text())

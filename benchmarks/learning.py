@@ -549,12 +549,15 @@ def phase_times(run_dir: Path) -> dict:
 def checkpoint_point(run_dir: Path, ckpt: Path) -> Optional[dict]:
     """The checkpoint's counters and its evaluation on the test scenarios; None if not evaluated."""
     path = eval_file(run_dir, ckpt)
-    if not path.is_file():
-        return None
+    return _point(ckpt.name, ckpt, path) if path.is_file() else None
+
+
+def _point(name: str, ckpt: Path, eval_path: Path) -> dict:
+    """One evaluated policy: the counters its checkpoint saved, the test metrics of ``eval_path``."""
     counters = _find_counters(json.loads((ckpt / STATE_FILE).read_text()))
-    ev = json.loads(path.read_text())
+    ev = json.loads(eval_path.read_text())
     wall = counters.get("wall_time")
-    return {"checkpoint": ckpt.name, "step": ev["step"], "wall_time_s": wall,
+    return {"checkpoint": name, "step": ev["step"], "wall_time_s": wall,
             "minutes": None if wall is None else wall / 60.0, "updates": counters.get("updates"),
             "episodes": ev["summary"].get("episodes"), **{k: ev["summary"].get(k) for k in POINT_KEYS}}
 
@@ -569,12 +572,7 @@ def selected_point(run_dir: Path) -> Optional[dict]:
     from dreamer_sac.training.checkpoint import latest_checkpoint
 
     ckpt = latest_checkpoint(best)
-    counters = _find_counters(json.loads((ckpt / STATE_FILE).read_text()))
-    ev = json.loads(path.read_text())
-    wall = counters.get("wall_time")
-    return {"checkpoint": f"{RunDir.BEST}/{ckpt.name}", "step": ev["step"], "wall_time_s": wall,
-            "minutes": None if wall is None else wall / 60.0, "updates": counters.get("updates"),
-            "episodes": ev["summary"].get("episodes"), **{k: ev["summary"].get(k) for k in POINT_KEYS}}
+    return _point(f"{RunDir.BEST}/{ckpt.name}", ckpt, path)
 
 
 def collect_run(run: Run) -> dict:

@@ -25,7 +25,7 @@ import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Dict, List, Tuple
+from typing import Dict, List
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -34,7 +34,6 @@ from dreamer_sac.experiments.stats import bootstrap_ci  # noqa: E402
 from dreamer_sac.training.checkpoint import list_checkpoints  # noqa: E402
 from dreamer_sac.training.selection import Selection  # noqa: E402
 
-SETS = {"val": "--scenarios val", "test": "--scenarios test"}
 KEYS = ("return_mean", "success_rate", "end_time_out", "end_crash_vehicle", "end_out_of_road",
         "route_completion_mean", "avg_speed_kmh")
 

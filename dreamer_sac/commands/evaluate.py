@@ -21,20 +21,16 @@ def main(args) -> int:
     if threads is not None and threads < 1:
         raise ConfigError(f"--threads {threads}: must be at least 1")
     path = Path(args.path)
-    selected = bool(getattr(args, "selected", False))
-    if selected and getattr(args, "best", False):
+    best, selected = bool(getattr(args, "best", False)), bool(getattr(args, "selected", False))
+    if best and selected:
         raise ConfigError("--best and --selected: give one (--selected falls back to the newest checkpoint)")
-    if selected:
+    if best or selected:
+        flag = "--best" if best else "--selected"
         if not RunDir(path).config.exists():
-            raise ConfigError(f"--selected {path}: give the run directory (it holds {RunDir.CONFIG})")
-        # the policy the run reports: its validation-selected one where it has one, else its newest
-        policy = "best" if RunDir(path).best.is_dir() else "latest"
-        path = RunDir(path).best if policy == "best" else path
-    elif getattr(args, "best", False):
-        if not RunDir(path).config.exists():
-            raise ConfigError(f"--best {path}: give the run directory (it holds {RunDir.CONFIG} and {RunDir.BEST}/)")
-        path = RunDir(path).best
-        if not path.is_dir():
+            raise ConfigError(f"{flag} {path}: give the run directory (it holds {RunDir.CONFIG} and {RunDir.BEST}/)")
+        if RunDir(path).best.is_dir():  # the policy the run reports: its validation-selected one
+            path = RunDir(path).best
+        elif best:
             raise ConfigError(f"--best: {args.path} has no {RunDir.BEST}/ checkpoint; it is written by training "
                               f"with train.val_every > 0 (model selection on the val scenarios)")
     from_best = path.name == RunDir.BEST or path.parent.name == RunDir.BEST

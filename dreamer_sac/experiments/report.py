@@ -58,6 +58,8 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 EVAL_COLUMNS = (("return_mean", "Return", 1), ("success_rate", "Success", 2), ("collision_per_km", "Collision (/km)", 2),
                 ("out_of_road_per_km", "Out-of-road (/km)", 2), ("avg_speed_kmh", "Avg speed (km/h)", 1),
                 ("avg_distance_m", "Avg dist (m)", 1), ("max_distance_m", "Max dist (m)", 1))
+# the eval JSON's checkpoint_kind, as the evaluation section names it
+CHECKPOINT_KINDS = {"best": "validation-selected checkpoint (RUN/best)", "latest": "newest checkpoint"}
 
 
 def _eval_values(runs: Sequence[RunLog], scenarios: str, key: str) -> List[float]:
@@ -197,13 +199,13 @@ class Report:
                 rows.append([group, len(gruns), episodes] + [fmt_ci(*_ci_of(_eval_values(gruns, scenarios, k)), d)
                                                              for k, _title, d in EVAL_COLUMNS])
             first = runs[0].evals[scenarios]
-            policy = "sampled policy" if first.get("policy") == "stochastic" else "deterministic policy"
+            shown = first.get("scenarios") or scenarios  # the file label (eval_test_best) names more than the set
             kinds = sorted({str(r.evals[scenarios].get("checkpoint_kind", "latest")) for r in runs})
-            which = {"best": "validation-selected checkpoint (RUN/best)", "latest": "newest checkpoint"}
-            self.add(f"### `{first.get('scenarios') or scenarios}` scenarios ({policy}; "
-                     + " / ".join(which.get(k, k) for k in kinds) + (f"; file `eval_{scenarios}.json`)"
-                                                                    if first.get("scenarios", scenarios) != scenarios
-                                                                    else ")"))
+            about = ["sampled policy" if first.get("policy") == "stochastic" else "deterministic policy",
+                     " / ".join(CHECKPOINT_KINDS.get(k, k) for k in kinds)]
+            if shown != scenarios:
+                about.append(f"file `eval_{scenarios}.json`")
+            self.add(f"### `{shown}` scenarios ({'; '.join(about)})")
             task = next((r.evals[scenarios].get("task") for r in runs if r.evals[scenarios].get("task")), None)
             if task:
                 self.add(f"Road `{task.get('map')}`, map seeds {task['seeds'][0]}-{task['seeds'][1]}, traffic density "

@@ -343,12 +343,17 @@ class Trainer:
         return result
 
     # ------------------------------------------------------------------ persistence
+    def _counters_now(self) -> Dict[str, Any]:
+        """A copy of the counters with the wall time brought up to now: what every saved state records."""
+        self.counters["wall_time"] = time.perf_counter() - self._start_wall
+        return dict(self.counters)
+
     def _checkpoint(self) -> Path:
         """Replay first, then the checkpoint that names how many replay rows belong to it, so a
         kill between the two leaves the previous checkpoint consistent (extra rows are ignored)."""
-        self.counters["wall_time"] = time.perf_counter() - self._start_wall
+        counters = self._counters_now()
         self.replay.save(self.files.replay)
-        state = {"counters": dict(self.counters), "replay_rows": int(self.replay.total_added),
+        state = {"counters": counters, "replay_rows": int(self.replay.total_added),
                  "replay_rng": self.replay.rng_state(), "action_rng": self.action_rng.bit_generator.state,
                  "config": self.config}
         return save_checkpoint(self.files.checkpoints, self.counters["step"], {"agent": self.agent},
@@ -446,9 +451,8 @@ class Trainer:
         metrics = self.evaluate(tcfg.val_episodes, scenarios="val")
         self.logger.log(step, metrics, "val")
         if self.selection.add(step, metrics):
-            self.counters["wall_time"] = time.perf_counter() - self._start_wall  # (else: the last checkpoint's)
             save_checkpoint(self.files.best, step, {"agent": self.agent}, None, self.agent.extra_state(),
-                            {"counters": dict(self.counters), "config": self.config, "val": metrics}, keep=1,
+                            {"counters": self._counters_now(), "config": self.config, "val": metrics}, keep=1,
                             include_rng=False)
         atomic_write_json(self.files.selection, json_safe(self.selection.to_dict("val", tcfg.val_episodes)))
 

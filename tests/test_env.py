@@ -238,6 +238,38 @@ def test_determinism_same_scenario_same_actions(driving_env):
         np.testing.assert_array_equal(x["vector"], y["vector"])
 
 
+def test_random_start_spawns_along_the_route_to_the_same_destination(driving_env):
+    env = driving_env()
+    _, info = env.reset(options={"scenario": 2})
+    full, start_pos = info["route_length"], np.asarray(env.vehicle.position)
+    final_road = env.vehicle.navigation.checkpoints[-2:]
+    _, info = env.reset(options={"scenario": 2, "start": 0.75})
+    startable = full - env.START_END_MARGIN_M
+    # scenario 2's point at 3/4 is clear of traffic (its halfway point is not): the first try holds
+    # (start_m is measured on the shortest lane of each road, the lengths the target was placed on)
+    assert info["start_m"] == pytest.approx(0.75 * startable, abs=1.0)
+    # MetaDrive's route now begins at the start of the spawn road, and still ends where it did
+    assert full - info["start_m"] - 1.0 <= info["route_length"] < full
+    assert env.vehicle.navigation.checkpoints[-2:] == final_road, "the destination must stay the route's own"
+    assert np.linalg.norm(np.asarray(env.vehicle.position) - start_pos) > 0.3 * full  # straight-line distance
+    assert all(o["distance_m"] >= env.START_CLEARANCE_M for o in env.traffic())
+    _, _, _, _, step = env.step(np.array([0.0, 0.3], np.float32))
+    assert step["start_m"] == info["start_m"] and not step["crash"]
+    # the spawn config is restored: the next plain reset starts at the beginning again
+    _, info = env.reset(options={"scenario": 2})
+    assert info["start_m"] == 0.0 and info["route_length"] == pytest.approx(full)
+    np.testing.assert_allclose(env.vehicle.position, start_pos, atol=4.0)  # MetaDrive draws the lane
+
+
+def test_random_start_applies_to_the_training_set_only(driving_env):
+    env = driving_env(EnvConfig(random_start=1.0), scenarios="train")
+    starts = [env.reset(seed=s)[1]["start_m"] for s in range(3)]
+    assert all(m > 0.0 for m in starts) or sum(m > 0.0 for m in starts) >= 2  # a start may fall back when crowded
+    assert env.reset(seed=1)[1]["start_m"] == starts[1], "the same seed gives the same start"
+    env = driving_env(EnvConfig(random_start=1.0), scenarios="test")
+    assert [env.reset(seed=s)[1]["start_m"] for s in range(3)] == [0.0, 0.0, 0.0]
+
+
 # ----------------------------------------------------------------------------- top-down orientation
 def _road_gradient_angle(image: np.ndarray) -> float:
     """Dominant intensity-gradient direction (deg) of the road channel near the ego; 0 = horizontal

@@ -11,7 +11,7 @@ from dreamer_sac.envs.workers import EnvFactory
 
 # the info keys MetaDriveCCEnv.step returns (dreamer_sac/envs/driving.py)
 STEP_INFO_KEYS = {"r_eff", "r_lane", "r_term", "crash", "out_of_road", "crash_vehicle", "crash_object", "arrive_dest",
-                  "route_completion", "distance", "speed_kmh", "scenario", "map_seed", "terminated", "truncated"}
+                  "route_completion", "distance", "start_m", "speed_kmh", "scenario", "map_seed", "terminated", "truncated"}
 
 
 def make(**kw) -> FakeDrivingEnv:
@@ -116,3 +116,40 @@ def test_random_policy_is_far_below_an_oracle():
         return np.array([np.clip(-(env._drift * v / V_MAX + env._y) / STEER, -1, 1), 1.0])
 
     assert mean_return(lambda: rng.uniform(-1, 1, 2)) < 10.0 < 50.0 < mean_return(oracle)
+
+
+# ----------------------------------------------------------------------------- random starts (env.random_start)
+def test_scenario_set_start_draws_only_when_asked():
+    from dreamer_sac.envs.config import ScenarioSet
+
+    train, test = ScenarioSet.named("train"), ScenarioSet.named("test")
+    rng = np.random.default_rng(0)
+    state = rng.bit_generator.state
+    assert train.start(rng, 0.0) is None and test.start(rng, 1.0) is None
+    assert rng.bit_generator.state == state, "no random start configured: the reset stream must not change"
+    assert test.start(rng, 0.0, {"start": 0.25}) == 0.25  # forced on any set
+    with pytest.raises(ValueError, match="start=1.5"):
+        train.start(rng, 0.0, {"start": 1.5})
+    draws = [train.start(rng, 0.3) for _ in range(4000)]
+    started = [u for u in draws if u is not None]
+    assert len(started) / len(draws) == pytest.approx(0.3, abs=0.03)
+    assert 0.0 <= min(started) and max(started) < 1.0 and np.mean(started) == pytest.approx(0.5, abs=0.03)
+
+
+def test_fake_random_start_moves_the_car_along_the_road_and_keeps_the_destination():
+    env = FakeDrivingEnv(EnvConfig(kind="fake", image_size=32, random_start=1.0), "train")
+    _, info = env.reset(seed=1)
+    start = info["start_m"]
+    assert 0.0 <= start <= ROAD_LENGTH - 10.0 and env._x == start
+    assert info["route_length"] == pytest.approx(ROAD_LENGTH - start)
+    _, _, _, _, step = env.step(np.array([0.0, 1.0], np.float32))
+    assert step["start_m"] == start and step["distance"] == pytest.approx(ACCEL * DT)  # metres since the start
+    assert step["route_completion"] == pytest.approx(ACCEL * DT / (ROAD_LENGTH - start))
+    # forced halfway: arrives after the remaining 25 m; the same seed gives the same start
+    _, info = env.reset(options={"start": 0.5, "scenario": 0})
+    assert info["start_m"] == pytest.approx(0.5 * (ROAD_LENGTH - 10.0))
+    assert env.reset(seed=4)[1]["start_m"] == env.reset(seed=4)[1]["start_m"]
+    # validation and test always start at the beginning
+    for name in ("val", "test"):
+        other = FakeDrivingEnv(EnvConfig(kind="fake", image_size=32, random_start=1.0), name)
+        assert all(other.reset(seed=s)[1]["start_m"] == 0.0 for s in range(5))

@@ -70,3 +70,19 @@ def test_killed_after_a_checkpoint_resumes_to_the_end_and_evaluates(tmp_path, al
     assert cli_main(["eval", str(out), "--scenarios", "test", "--episodes", "1"]) == 0
     result = json.loads((out / "eval_test.json").read_text())
     assert result["algo"] == algo and result["summary"]["episodes"] == 1
+
+
+def test_random_starts_reach_training_episodes_only(tmp_path):
+    """``env.random_start=1``: every training episode starts along the road (logged as
+    ``train/episode/start_m``), while the evaluation drives from the start as always."""
+    out = tmp_path / "rs"
+    argv = ["train", "--algo", "sac", "--preset", "debug", "--out", str(out), "--no-progress"]
+    for s in SETS + ["env.random_start=1.0", "train.final_eval_episodes=2"]:
+        argv += ["--set", s]
+    assert cli_main(argv) == 0
+    records = read_metrics(out / "metrics.jsonl")
+    episodes = [r for r in records if "train/episode/return" in r]
+    assert episodes and all(0.0 < r["train/episode/start_m"] <= 40.0 for r in episodes)
+    evaluation = [r for r in records if "eval/return_mean" in r]
+    assert evaluation and not any("start_m" in k for r in evaluation for k in r)
+    assert json.loads((out / "config.json").read_text())["env"]["random_start"] == 1.0

@@ -110,6 +110,23 @@ class ScenarioSet:
             return index
         return int(rng.integers(self.num_scenarios))
 
+    def start(self, rng, random_start: float, options: Optional[dict] = None) -> Optional[float]:
+        """Where a reset starts, as a fraction of the startable route (0 = its beginning), or None
+        for the route's own start. ``options["start"]`` (a fraction in [0, 1]) forces it on any set;
+        otherwise only the ``train`` set starts at random, with probability ``random_start``
+        (``env.random_start``), uniform along the route. ``rng`` is drawn from only when
+        ``random_start > 0``, so a config without random starts keeps its reset stream."""
+        if options and options.get("start") is not None:
+            fraction = float(options["start"])
+            if not 0.0 <= fraction <= 1.0:
+                raise ValueError(f"start={fraction}: a fraction of the route in [0, 1]")
+            return fraction
+        if self.name != "train" or random_start <= 0.0:
+            return None
+        if rng.random() >= random_start:
+            return None
+        return float(rng.random())
+
 
 def as_scenario_set(scenarios) -> ScenarioSet:
     """A set name (``train``/``test``/``val``/``long``) or a :class:`ScenarioSet` -> ScenarioSet."""
@@ -212,6 +229,11 @@ class EnvConfig:
     success_reward: float = field(default=10.0, metadata={"help": "r_success, added on arrival (paper Eq. 5)."})
     crash_penalty: float = field(default=40.0, metadata={"help": "p_crash, subtracted on a collision (paper Eq. 5)."})
     out_of_road_penalty: float = field(default=40.0, metadata={"help": "p_out, subtracted when leaving the road (paper Eq. 5)."})
+    random_start: float = field(default=0.0, metadata={
+        "range": "[0, 1]",
+        "help": "Fraction of the training set's resets that start at a uniformly random point of the route instead of its "
+                "beginning (the rest of the route, up to the same destination); validation, test and long sets always "
+                "start at the beginning. 0 = the paper (every episode from the start)."})
     metadrive: Dict[str, Any] = field(
         default_factory=dict,
         metadata={"help": "Further MetaDrive options passed through to its config, e.g. "

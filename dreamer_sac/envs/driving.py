@@ -280,6 +280,7 @@ class MetaDriveCCEnv(gym.Env):
         })
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         self.scenario: Optional[int] = None
+        self._start_m = 0.0
         self._distance = 0.0
         self._last_position = np.zeros(2)
 
@@ -287,13 +288,71 @@ class MetaDriveCCEnv(gym.Env):
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         super().reset(seed=seed)
         index = self.scenario = self.scenarios.pick(self.np_random, options)
+        start = self.scenarios.start(self.np_random, self.cfg.random_start, options)
         obs, _ = self._env.reset(seed=self.start_seed + index)
+        self._start_m = 0.0
+        if start is not None:
+            obs = self._start_along_route(start)
         vehicle = self._env.agent
         self._distance = 0.0
         self._last_position = np.asarray(vehicle.position, dtype=np.float64)
         info = {"scenario": index, "map_seed": self.start_seed + index,
-                "route_length": float(vehicle.navigation.total_length)}
+                "route_length": float(vehicle.navigation.total_length), "start_m": self._start_m}
         return obs, info
+
+    # a random start (env.random_start) lies on the route between its beginning and this many metres
+    # before its end, and at least START_CLEARANCE_M (centre to centre) from every other vehicle
+    START_END_MARGIN_M = 20.0
+    START_CLEARANCE_M = 10.0
+    START_TRIES = 4
+
+    def _route_roads(self):
+        """The roads of the current route in order: (start node, end node, lanes, length of the
+        shortest lane) each, from the navigation's checkpoints."""
+        network = self._env.current_map.road_network
+        nodes = self._env.agent.navigation.checkpoints
+        roads = []
+        for a, b in zip(nodes[:-1], nodes[1:]):
+            lanes = network.graph[a][b]
+            roads.append((a, b, lanes, min(float(lane.length) for lane in lanes)))
+        return roads
+
+    def _start_along_route(self, fraction: float):
+        """Reset the same scenario again with the car spawned ``fraction`` of the way along the
+        startable route (its first ``length - START_END_MARGIN_M`` metres); the destination is the
+        route's own. MetaDrive spawns from ``agent_configs.default_agent`` (spawn road, longitude;
+        it picks the lane itself), so that is set for this reset and restored. If the spot is
+        within START_CLEARANCE_M of traffic (MetaDrive places cars in clusters), the next try draws a
+        new fraction from the env's generator (uniform again); after START_TRIES the episode starts
+        at the beginning. Sets ``self._start_m`` (metres of
+        the route before the start point, 0 for the beginning) and returns the observation."""
+        roads = self._route_roads()
+        startable = max(sum(r[3] for r in roads) - self.START_END_MARGIN_M, 0.0)
+        agent_cfg = self._env.config["agent_configs"]["default_agent"]
+        saved = (agent_cfg["spawn_lane_index"], agent_cfg["spawn_longitude"])
+        seed = self.start_seed + self.scenario
+        try:
+            for attempt in range(self.START_TRIES):
+                if attempt:
+                    fraction = float(self.np_random.random())
+                target = fraction * startable
+                before = 0.0
+                for a, b, lanes, length in roads:
+                    if target < before + length or (a, b) == roads[-1][:2]:
+                        break
+                    before += length
+                longitude = float(np.clip(target - before, 1.0, max(length - 1.0, 1.0)))
+                agent_cfg["spawn_lane_index"] = (a, b, 0)  # MetaDrive draws the lane (random_spawn_lane_index)
+                agent_cfg["spawn_longitude"] = longitude
+                obs, _ = self._env.reset(seed=seed)
+                if all(o["distance_m"] >= self.START_CLEARANCE_M for o in self.traffic()):
+                    self._start_m = before + longitude
+                    return obs
+        finally:
+            agent_cfg["spawn_lane_index"], agent_cfg["spawn_longitude"] = saved
+        obs, _ = self._env.reset(seed=seed)
+        self._start_m = 0.0
+        return obs
 
     def step(self, action):
         action = np.clip(np.asarray(action, dtype=np.float32).reshape(2), -1.0, 1.0)
@@ -312,6 +371,7 @@ class MetaDriveCCEnv(gym.Env):
             "arrive_dest": bool(md_info["arrive_dest"]),
             "route_completion": float(md_info["route_completion"]),
             "distance": self._distance,  # metres driven since reset
+            "start_m": self._start_m,  # metres of the route before where this episode started (env.random_start)
             "speed_kmh": float(vehicle.speed_km_h),
             "scenario": self.scenario,
             "map_seed": self.start_seed + self.scenario,

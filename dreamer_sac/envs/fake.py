@@ -41,6 +41,7 @@ ACCEL = 2.5  # m/s per decision at full throttle
 STEER = 0.25  # lane half-widths per decision at full steering
 DT = 0.4  # seconds per decision (MetaDrive's 20 x 0.02 s)
 MAX_DRIFT = 0.12  # |d| of the most drifting scenario, lane half-widths per decision at V_MAX
+START_END_MARGIN = 10.0  # a random start (env.random_start) is at most ROAD_LENGTH - this metres along
 
 
 class FakeDrivingEnv(gym.Env):
@@ -64,7 +65,7 @@ class FakeDrivingEnv(gym.Env):
         })
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         self.scenario: Optional[int] = None
-        self._x = self._y = self._v = self._drift = 0.0
+        self._x = self._y = self._v = self._drift = self._start_m = 0.0
         self._t = 0
 
     # ------------------------------------------------------------------ helpers
@@ -93,9 +94,12 @@ class FakeDrivingEnv(gym.Env):
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         super().reset(seed=seed)
         index = self.scenario = self.scenarios.pick(self.np_random, options)
+        start = self.scenarios.start(self.np_random, self.cfg.random_start, options)
         self._drift = self._drift_of(self.start_seed + index)
-        self._x, self._y, self._v, self._t = 0.0, 0.0, 0.0, 0
-        return self._obs(), {"scenario": index, "map_seed": self.start_seed + index, "route_length": ROAD_LENGTH}
+        self._start_m = 0.0 if start is None else start * (ROAD_LENGTH - START_END_MARGIN)
+        self._x, self._y, self._v, self._t = self._start_m, 0.0, 0.0, 0
+        return self._obs(), {"scenario": index, "map_seed": self.start_seed + index,
+                             "route_length": ROAD_LENGTH - self._start_m, "start_m": self._start_m}
 
     def step(self, action):
         cfg = self.cfg
@@ -115,8 +119,8 @@ class FakeDrivingEnv(gym.Env):
         info = {
             "r_eff": float(r_eff), "r_lane": float(r_lane), "r_term": float(r_term),
             "crash": False, "out_of_road": bool(out), "crash_vehicle": False, "crash_object": False,
-            "arrive_dest": bool(arrived), "route_completion": float(min(x / ROAD_LENGTH, 1.0)),
-            "distance": float(x), "speed_kmh": 3.6 * v, "scenario": self.scenario,
+            "arrive_dest": bool(arrived), "route_completion": float(min((x - self._start_m) / (ROAD_LENGTH - self._start_m), 1.0)),
+            "distance": float(x - self._start_m), "start_m": self._start_m, "speed_kmh": 3.6 * v, "scenario": self.scenario,
             "map_seed": self.start_seed + self.scenario, "terminated": terminated, "truncated": truncated,
         }
         return self._obs(), float(r_eff + r_lane + r_term), terminated, truncated, info

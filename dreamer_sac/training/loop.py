@@ -276,6 +276,8 @@ class Trainer:
         self.replay.add(ReplayRow.final(s.next_obs, self.action_dim))
         self.counters["episodes"] += 1
         summary = self._episode.stats.summary()
+        if s.info.get("start_m"):  # a random start (env.random_start): where along the route it began
+            summary["start_m"] = float(s.info["start_m"])
         self._last_return = summary["return"]
         self.logger.log(self.counters["step"], {f"episode/{k}": v for k, v in summary.items()}, "train")
         obs, _ = self._train_env.reset()

@@ -30,3 +30,15 @@ def test_run_dir_lists_evaluations_and_knows_a_started_run(tmp_path):
     assert run.holds_run()
     run.clear()
     assert not run.path.exists()
+
+
+def test_machine_description_names_the_cpu_model_and_amx():
+    """Runs on different CPU models are not comparable at equal wall time: the record must say which."""
+    from dreamer_sac.utils.machine import cpu_model, machine_description
+
+    xeon = "processor\t: 0\nmodel name\t: Intel(R) Xeon(R) Platinum 8480+\nflags\t\t: fpu avx512f amx_bf16 amx_tile\n" * 2
+    amd = "processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu avx2 vaes\n"
+    assert cpu_model(xeon) == "Intel(R) Xeon(R) Platinum 8480+, AMX"
+    assert cpu_model(amd) == "AMD EPYC, no AMX"
+    assert cpu_model("") != ""  # no model line: the platform's name
+    assert "CPU cores" in machine_description()

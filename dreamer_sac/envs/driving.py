@@ -324,13 +324,15 @@ class MetaDriveCCEnv(gym.Env):
         it picks the lane itself), so that is set for this reset and restored. If the spot is
         within START_CLEARANCE_M of traffic (MetaDrive places cars in clusters), the next try draws a
         new fraction from the env's generator (uniform again); after START_TRIES the episode starts
-        at the beginning. Sets ``self._start_m`` (metres of
-        the route before the start point, 0 for the beginning) and returns the observation."""
+        at the beginning. Sets ``self._start_m`` (metres of the route before the start point, 0 for
+        the beginning) and returns the observation."""
         roads = self._route_roads()
+        seed = self.start_seed + self.scenario
+        if not roads:  # no road to walk along: the plain start
+            return self._env.reset(seed=seed)[0]
         startable = max(sum(r[3] for r in roads) - self.START_END_MARGIN_M, 0.0)
         agent_cfg = self._env.config["agent_configs"]["default_agent"]
         saved = (agent_cfg["spawn_lane_index"], agent_cfg["spawn_longitude"])
-        seed = self.start_seed + self.scenario
         try:
             for attempt in range(self.START_TRIES):
                 if attempt:

@@ -4,11 +4,37 @@ from __future__ import annotations
 
 import os
 import platform
+from typing import Optional
+
+
+def cpu_model(cpuinfo: Optional[str] = None) -> str:
+    """The CPU's model name and whether it has AMX (bf16 matrix units: ``train.precision=auto``
+    computes in bfloat16 only there), e.g. ``"AMD EPYC, no AMX"``; ``platform`` where
+    ``/proc/cpuinfo`` is missing. Runs on different CPU models are not comparable at equal wall
+    time: on a 2-core AMD EPYC the `cpu` preset's SAC ran 1.6x slower per update than on the 2-core
+    Xeon of the earlier measurements (benchmarks/results/learning_cpu/README.md)."""
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                cpuinfo = f.read()
+        except OSError:
+            return platform.processor() or platform.machine()
+    name, flags = "", set()
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key == "model name" and not name:
+            name = value.strip()
+        elif key == "flags" and not flags:
+            flags = set(value.split())
+    if not name:
+        return platform.processor() or platform.machine()
+    return f"{name}, {'AMX' if 'amx_bf16' in flags else 'no AMX'}"
 
 
 def machine_description() -> str:
-    """``<cpu>, <n> CPU cores, <gpu or "no GPU">, torch <version>``."""
+    """``<cpu model, AMX or not>, <n> CPU cores, <gpu or "no GPU">, torch <version>``."""
     import torch
 
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
-    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, {gpu}, torch {torch.__version__}"
+    return f"{cpu_model()}, {os.cpu_count()} CPU cores, {gpu}, torch {torch.__version__}"

@@ -264,7 +264,7 @@ def test_random_start_spawns_along_the_route_to_the_same_destination(driving_env
 def test_random_start_applies_to_the_training_set_only(driving_env):
     env = driving_env(EnvConfig(random_start=1.0), scenarios="train")
     starts = [env.reset(seed=s)[1]["start_m"] for s in range(3)]
-    assert all(m > 0.0 for m in starts) or sum(m > 0.0 for m in starts) >= 2  # a start may fall back when crowded
+    assert sum(m > 0.0 for m in starts) >= 2  # a start may fall back to the beginning when crowded
     assert env.reset(seed=1)[1]["start_m"] == starts[1], "the same seed gives the same start"
     env = driving_env(EnvConfig(random_start=1.0), scenarios="test")
     assert [env.reset(seed=s)[1]["start_m"] for s in range(3)] == [0.0, 0.0, 0.0]

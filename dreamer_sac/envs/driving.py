@@ -307,15 +307,11 @@ class MetaDriveCCEnv(gym.Env):
     START_TRIES = 4
 
     def _route_roads(self):
-        """The roads of the current route in order: (start node, end node, lanes, length of the
-        shortest lane) each, from the navigation's checkpoints."""
-        network = self._env.current_map.road_network
+        """The roads of the current route in order: (start node, end node, length of the shortest
+        lane) each, from the navigation's checkpoints."""
+        graph = self._env.current_map.road_network.graph
         nodes = self._env.agent.navigation.checkpoints
-        roads = []
-        for a, b in zip(nodes[:-1], nodes[1:]):
-            lanes = network.graph[a][b]
-            roads.append((a, b, lanes, min(float(lane.length) for lane in lanes)))
-        return roads
+        return [(a, b, min(float(lane.length) for lane in graph[a][b])) for a, b in zip(nodes[:-1], nodes[1:])]
 
     def _start_along_route(self, fraction: float):
         """Reset the same scenario again with the car spawned ``fraction`` of the way along the
@@ -328,18 +324,16 @@ class MetaDriveCCEnv(gym.Env):
         the beginning) and returns the observation."""
         roads = self._route_roads()
         seed = self.start_seed + self.scenario
-        if not roads:  # no road to walk along: the plain start
-            return self._env.reset(seed=seed)[0]
-        startable = max(sum(r[3] for r in roads) - self.START_END_MARGIN_M, 0.0)
+        startable = max(sum(r[2] for r in roads) - self.START_END_MARGIN_M, 0.0)
         agent_cfg = self._env.config["agent_configs"]["default_agent"]
         saved = (agent_cfg["spawn_lane_index"], agent_cfg["spawn_longitude"])
         try:
-            for attempt in range(self.START_TRIES):
+            for attempt in range(self.START_TRIES if roads else 0):  # no road to walk along: the plain start
                 if attempt:
                     fraction = float(self.np_random.random())
                 target = fraction * startable
                 before = 0.0
-                for a, b, lanes, length in roads:
+                for a, b, length in roads:
                     if target < before + length or (a, b) == roads[-1][:2]:
                         break
                     before += length
@@ -352,9 +346,7 @@ class MetaDriveCCEnv(gym.Env):
                     return obs
         finally:
             agent_cfg["spawn_lane_index"], agent_cfg["spawn_longitude"] = saved
-        obs, _ = self._env.reset(seed=seed)
-        self._start_m = 0.0
-        return obs
+        return self._env.reset(seed=seed)[0]  # self._start_m stays 0 (set by reset)
 
     def step(self, action):
         action = np.clip(np.asarray(action, dtype=np.float32).reshape(2), -1.0, 1.0)

@@ -18,7 +18,7 @@ def cpu_model(cpuinfo: Optional[str] = None) -> str:
             with open("/proc/cpuinfo") as f:
                 cpuinfo = f.read()
         except OSError:
-            return platform.processor() or platform.machine()
+            cpuinfo = ""
     name, flags = "", set()
     for line in cpuinfo.splitlines():
         key, _, value = line.partition(":")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -270,3 +271,40 @@ def test_posthoc_selection_validates_the_trainers_steps_and_picks_with_its_rule(
     doc = {"commit": "c", "val_episodes": 20, "from": 3000, "every": 3000, "test_episodes": 50, "command": "x",
            "runs": [row], "summary": ps.summarize([row])}
     assert "| screen/dreamer-sac_s4 | 4 | 3k: 10/1%, 6k: 30/3%, 7k: 20/2% | 6,000 | **250.0**, 25%, 0% |" in ps.markdown(doc)
+
+
+DEVICE_CHECK = BENCH / "device_check.sh"
+
+
+def test_device_check_names_a_bad_mode_and_a_missing_out():
+    r = subprocess.run(["bash", str(DEVICE_CHECK), "bogus"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "unknown mode 'bogus'" in r.stderr
+    env = {k: v for k, v in os.environ.items() if k != "OUT"}
+    r = subprocess.run(["bash", str(DEVICE_CHECK), "run"], env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "set OUT" in r.stderr
+
+
+@pytest.mark.slow
+def test_device_check_smoke_on_cpu_writes_what_it_promises(tmp_path):
+    """The prepared GPU check, at toy sizes on the CPU: the three JSON files and the log, and the
+    training rates are the run's own counters."""
+    out = tmp_path / "out"
+    env = dict(os.environ, DEVICE="cpu", SMOKE="1", OUT=str(out), PY=sys.executable)
+    r = subprocess.run(["bash", str(DEVICE_CHECK), "run"], env=env, capture_output=True, text=True, timeout=900)
+    log = (out / "log.txt").read_text() if (out / "log.txt").exists() else ""
+    assert r.returncode == 0, r.stdout + r.stderr + log[-4000:]
+    assert sorted(p.name for p in out.iterdir()) == ["device.json", "log.txt", "precision.json", "train.json"]
+    dev = json.loads((out / "device.json").read_text())
+    assert dev["device"] == "cpu" and dev["precision_auto"] in ("fp32", "bf16")
+    prec = json.loads((out / "precision.json").read_text())
+    (entry,) = prec["sizes"].values()
+    for p in ("fp32", "bf16"):
+        assert entry["sides"][p]["world_model"]["median"] > 0
+    train = json.loads((out / "train.json").read_text())
+    assert sorted(train) == ["train_bf16", "train_fp32"]
+    for p in ("bf16", "fp32"):
+        run = train[f"train_{p}"]
+        c = run["counters"]
+        assert run["precision"] == p and c["step"] > 0
+        assert run["env_steps_per_s"] == pytest.approx(c["step"] / c["wall_time"])
+        assert run["time_per_phase_s"]  # the trainer's phase timers reached the summary

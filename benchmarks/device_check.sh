@@ -106,11 +106,10 @@ for p in bf16 fp32; do
 done
 
 step summary 60 "$PY" - "$OUT/train.json" "$WORK/train_bf16" "$WORK/train_fp32" <<'EOF'
-import importlib.util, json, sys
+import json, sys
 from pathlib import Path
-spec = importlib.util.spec_from_file_location("learning", "benchmarks/learning.py")
-learning = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(learning)
+sys.path.insert(0, "benchmarks")
+import learning  # benchmarks/learning.py: phase_times reads a run's metrics.jsonl
 out, runs = sys.argv[1], sys.argv[2:]
 result = {}
 for run in map(Path, runs):

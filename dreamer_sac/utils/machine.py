@@ -4,7 +4,30 @@ from __future__ import annotations
 
 import os
 import platform
-from typing import Optional
+from typing import Optional, Set, Tuple
+
+
+def read_cpuinfo() -> str:
+    """The text of ``/proc/cpuinfo``; "" where it cannot be read (not Linux)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+            return fh.read()
+    except OSError:
+        return ""
+
+
+def cpuinfo_fields(cpuinfo: str) -> Tuple[str, Optional[Set[str]]]:
+    """The first ``model name`` ("" if none) and the first ``flags`` line (None if none) of a
+    ``/proc/cpuinfo`` text: the one parser of that file (also :func:`dreamer_sac.utils.precision.cpu_has_amx_bf16`)."""
+    name, flags = "", None
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key == "model name" and not name:
+            name = value.strip()
+        elif key == "flags" and flags is None:
+            flags = set(value.split())
+    return name, flags
 
 
 def cpu_model(cpuinfo: Optional[str] = None) -> str:
@@ -13,23 +36,10 @@ def cpu_model(cpuinfo: Optional[str] = None) -> str:
     ``/proc/cpuinfo`` is missing. Runs on different CPU models are not comparable at equal wall
     time: on a 2-core AMD EPYC the `cpu` preset's SAC ran 1.6x slower per update than on the 2-core
     Xeon of the earlier measurements (benchmarks/results/learning_cpu/README.md)."""
-    if cpuinfo is None:
-        try:
-            with open("/proc/cpuinfo") as f:
-                cpuinfo = f.read()
-        except OSError:
-            cpuinfo = ""
-    name, flags = "", set()
-    for line in cpuinfo.splitlines():
-        key, _, value = line.partition(":")
-        key = key.strip()
-        if key == "model name" and not name:
-            name = value.strip()
-        elif key == "flags" and not flags:
-            flags = set(value.split())
+    name, flags = cpuinfo_fields(read_cpuinfo() if cpuinfo is None else cpuinfo)
     if not name:
         return platform.processor() or platform.machine()
-    return f"{name}, {'AMX' if 'amx_bf16' in flags else 'no AMX'}"
+    return f"{name}, {'AMX' if 'amx_bf16' in (flags or ()) else 'no AMX'}"
 
 
 def machine_description() -> str:

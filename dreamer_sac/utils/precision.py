@@ -39,15 +39,9 @@ def cpu_has_amx_bf16() -> bool:
     shipping AMX CPU has the bf16 unit). ``torch.backends.cpu.get_cpu_capability()`` is not
     enough: it reports ``AVX512`` on AMX machines too.
     """
-    flags = None
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
-            for line in fh:
-                if line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    break
-    except OSError:
-        flags = None
+    from dreamer_sac.utils.machine import cpuinfo_fields, read_cpuinfo
+
+    flags = cpuinfo_fields(read_cpuinfo())[1]
     if flags is not None:
         return "amx_bf16" in flags
     probe = getattr(torch.cpu, "_is_amx_tile_supported", None)

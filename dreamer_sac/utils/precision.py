@@ -24,6 +24,8 @@ from typing import ContextManager, Union
 
 import torch
 
+from dreamer_sac.utils.machine import cpuinfo_fields, read_cpuinfo
+
 PRECISIONS = ("auto", "fp32", "bf16")
 RESOLVED = ("fp32", "bf16")
 
@@ -39,8 +41,6 @@ def cpu_has_amx_bf16() -> bool:
     shipping AMX CPU has the bf16 unit). ``torch.backends.cpu.get_cpu_capability()`` is not
     enough: it reports ``AVX512`` on AMX machines too.
     """
-    from dreamer_sac.utils.machine import cpuinfo_fields, read_cpuinfo
-
     flags = cpuinfo_fields(read_cpuinfo())[1]
     if flags is not None:
         return "amx_bf16" in flags

@@ -11,6 +11,12 @@ checkpoints on the 50 test scenarios right after its training (before the next o
     python benchmarks/learning.py --minutes 60 --seeds 0 1 2 --algos dreamer-sac sac --max-runs 1 \
         --reference sac=benchmarks/results/learning_cpu/final --out benchmarks/results/learning_cpu/final_<commit>
 
+    # a screen of one change to Dreamer-SAC against an earlier measurement of the same algorithm:
+    # the arm `dreamer-sac@base` is read from DIR's dreamer-sac_s<seed> runs (labelled, never trained)
+    python benchmarks/learning.py --minutes 60 --seeds 0 1 2 --algos dreamer-sac dreamer-sac@base --max-runs 2 \
+        --set env.random_start=0.25 --reference dreamer-sac@base=benchmarks/results/learning_cpu/final_sac_91f16e1 \
+        --out benchmarks/results/learning_cpu/final_rs025_<commit>
+
     python benchmarks/learning.py --minutes 40 --parallel  # the old single-seed runs, both algorithms at once
 
 Runs: ``OUT/<algo>_s<seed>/`` with ``--seeds``; without it one run per algorithm in ``OUT/<algo>/``
@@ -92,6 +98,7 @@ POINT_KEYS = ("return_mean", "return_std", "success_rate", "crash_rate", "out_of
 MEAN_KEYS = ("return_mean", "success_rate", "route_completion_mean")
 STATE_FILE = "state.json"  # a checkpoint's JSON (dreamer_sac/training/checkpoint.py)
 EVAL_THREADS = 1  # torch threads per evaluation process (two run at once, each with a simulator worker)
+LABEL_SEP = "@"  # --algos dreamer-sac dreamer-sac@base --reference dreamer-sac@base=DIR: the same algorithm twice
 EVAL_LABEL = "test"  # `dreamer-sac eval CKPT --scenarios test --out DIR` writes DIR/eval_test.json
 
 
@@ -111,6 +118,14 @@ class Run:
     @property
     def name(self) -> str:
         return self.path.name
+
+    @property
+    def label(self) -> str:
+        """What the summaries call the run: its directory's name, or ``<algo>@<label>_s<seed>`` for a
+        labelled reference arm (``--reference dreamer-sac@base=DIR``), whose directory has the plain name."""
+        if LABEL_SEP not in self.algo:
+            return self.name
+        return self.algo if self.legacy else f"{self.algo}_s{self.seed}"
 
     @property
     def record(self) -> Path:
@@ -136,14 +151,23 @@ def plan_runs(out: Path, algos: Sequence[str], seeds: Optional[Sequence[int]] = 
     def where(a: str) -> Path:
         return Path(reference[a]) if a in reference else out
 
+    def base(a: str) -> str:  # a labelled reference arm's runs have the algorithm's own directory names
+        return a.partition(LABEL_SEP)[0]
+
     if seeds is None:
-        return [Run(a, 0, where(a) / a, legacy=True, reference=a in reference) for a in algos]
-    return [Run(a, int(s), where(a) / f"{a}_s{int(s)}", reference=a in reference) for s in seeds for a in algos]
+        return [Run(a, 0, where(a) / base(a), legacy=True, reference=a in reference) for a in algos]
+    return [Run(a, int(s), where(a) / f"{base(a)}_s{int(s)}", reference=a in reference) for s in seeds for a in algos]
 
 
 def parse_reference(specs: Sequence[str], algos: Sequence[str], out: Path) -> Dict[str, Path]:
     """``["sac=DIR", ...]`` -> ``{"sac": Path(DIR)}``: the algorithm must be one of ``algos``, DIR an
-    existing folder other than ``out``, each algorithm named once."""
+    existing folder other than ``out``, each algorithm named once.
+
+    ``ALGO@LABEL=DIR`` (named so in ``algos`` too) reads ALGO's runs of DIR as an arm of their own, so
+    a changed configuration of one algorithm is compared with an earlier measurement of the same
+    algorithm (``--algos dreamer-sac dreamer-sac@base --set ... --reference dreamer-sac@base=DIR``:
+    the differences are ``dreamer-sac - dreamer-sac@base``). Every labelled arm must be a reference:
+    there is no such algorithm to train."""
     ref: Dict[str, Path] = {}
     for spec in specs:
         algo, sep, folder = spec.partition("=")
@@ -159,6 +183,13 @@ def parse_reference(specs: Sequence[str], algos: Sequence[str], out: Path) -> Di
         if path.resolve() == out.resolve():
             raise SystemExit(f"--reference {spec!r}: {folder} is --out itself")
         ref[algo] = path
+    for algo in algos:
+        base, sep, label = algo.partition(LABEL_SEP)
+        if sep and (not base or not label or LABEL_SEP in label):
+            raise SystemExit(f"--algos {algo!r}: a labelled arm is ALGO{LABEL_SEP}LABEL, e.g. dreamer-sac{LABEL_SEP}base")
+        if sep and algo not in ref:
+            raise SystemExit(f"--algos {algo!r}: a labelled arm is read from earlier runs, never trained; "
+                             f"give --reference {algo}=DIR")
     return ref
 
 
@@ -593,7 +624,7 @@ def collect_run(run: Run) -> dict:
         elif state == "new":
             why = "not trained yet"
         ev, points, final = {}, [], None  # an .evals.json of an unfinished training says nothing
-    return {"run": run.name, "seed": run.seed, "preset": ev.get("preset"), "state": state, "state_why": why,
+    return {"run": run.label, "seed": run.seed, "preset": ev.get("preset"), "state": state, "state_why": why,
             "checkpoints": ev.get("checkpoints"), "evaluated": len(points), "to_evaluate": len(ev.get("chosen") or []),
             "points": points, "final": final, "selected": bool(ev.get("selected")),
             "last": points[-1] if points else None, "minutes_to_200": screen.minutes_to(points, THRESHOLD),
@@ -636,7 +667,7 @@ def collect(runs: Sequence[Run]) -> dict:
         entry = collect_run(run)
         algos.setdefault(run.algo, {"seeds": {}})["seeds"][str(run.seed)] = entry
         if entry["final"] is None:
-            missing[run.name] = (entry["state_why"] if entry["state"] != "done" else
+            missing[run.label] = (entry["state_why"] if entry["state"] != "done" else
                                  f"evaluated {entry['evaluated']} of {entry['to_evaluate']} checkpoints, not the last")
     return {"algos": algos, "means": means(algos), "differences": differences(algos), "runs": len(runs),
             "missing": missing}
@@ -890,7 +921,7 @@ def _print_plan(args, runs: List[Run]):
     for run, action, why in plan:
         if action == "evaluate" and args.train_only:
             action, why = "skip", f"{why}; --train-only: not evaluated"
-        print(f"[learning] {run.name}: {action} ({why})", flush=True)
+        print(f"[learning] {run.label}: {action} ({why})", flush=True)
     return plan
 
 
@@ -927,7 +958,7 @@ def run_and_summarise(args, out: Path, runs: List[Run], plan, algo_sets: Dict[st
     if args.train_only:
         for run, action, why in training_plan(runs):
             status = why if action in ("skip", "evaluate", "missing") else f"to train ({why})"
-            print(f"[learning] {run.name}: {status}", flush=True)
+            print(f"[learning] {run.label}: {status}", flush=True)
         return
     write_summaries(args, out, runs, algo_sets, exclude)
     print((out / "summary.md").read_text())

@@ -458,6 +458,37 @@ def test_reference_runs_are_read_from_their_folder_and_never_trained(tmp_path, m
     assert f"The sac runs are read from `{ref}`" in md and "sac_s2 (not trained yet)" in md
 
 
+def test_a_labelled_reference_arm_compares_a_change_with_the_same_algorithm(tmp_path, monkeypatch):
+    """--algos dreamer-sac dreamer-sac@base --reference dreamer-sac@base=DIR: a screen of one change
+    to Dreamer-SAC against an earlier measurement of Dreamer-SAC. The labelled arm reads DIR's
+    dreamer-sac_s<seed> runs, never trains, and the difference is the screen minus the base."""
+    ref = committed(tmp_path)  # dreamer-sac seeds 0-2 finished there: last checkpoints 280, 205, 180
+    new = tmp_path / "screen"
+    new.mkdir()
+    algos = ["dreamer-sac", "dreamer-sac@base"]
+    runs = learning.plan_runs(new, algos, [0, 1], learning.parse_reference([f"dreamer-sac@base={ref}"], algos, new))
+    assert [(r.algo, r.path, r.label, r.reference) for r in runs] == [
+        ("dreamer-sac", new / "dreamer-sac_s0", "dreamer-sac_s0", False),
+        ("dreamer-sac@base", ref / "dreamer-sac_s0", "dreamer-sac@base_s0", True),
+        ("dreamer-sac", new / "dreamer-sac_s1", "dreamer-sac_s1", False),
+        ("dreamer-sac@base", ref / "dreamer-sac_s1", "dreamer-sac@base_s1", True)]
+    machine = FakeMachine(monkeypatch, new)
+    machine.runs = runs
+    learning.main(["--minutes", "60", "--seeds", "0", "1", "--algos", *algos, "--out", str(new),
+                   "--set", "env.random_start=0.25", "--reference", f"dreamer-sac@base={ref}", "--max-runs", "1"])
+    # only the screen's seed 0 trains (its checkpoints 1000 and 3000 evaluate to 100 and 300)
+    assert [e for e in machine.events if e[0] in ("train", "eval")] == [
+        ("train", "dreamer-sac_s0"), ("eval", "dreamer-sac_s0", 1000), ("eval", "dreamer-sac_s0", 3000)]
+    doc = json.loads((new / "learning.json").read_text())
+    assert doc["reference"] == {"dreamer-sac@base": str(ref)}
+    assert doc["algos"]["dreamer-sac@base"]["seeds"]["1"]["final"]["return_mean"] == 205.0
+    d = doc["differences"]["dreamer-sac - dreamer-sac@base"]["return_mean"]
+    assert d["seeds"] == ["0"] and d["mean"] == pytest.approx(300.0 - 280.0)
+    md = (new / "summary.md").read_text()
+    assert "missing: dreamer-sac_s1 (not trained yet)." in md and "| dreamer-sac@base | 1 | 4,400 |" in md
+    assert set(json.loads((new / "summary.json").read_text())) == {"dreamer-sac", "dreamer-sac@base"}
+
+
 def test_reference_flag_errors(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
@@ -467,6 +498,12 @@ def test_reference_flag_errors(tmp_path):
             learning.parse_reference([spec], ALGOS, out)
     with pytest.raises(SystemExit, match="sac is named twice"):
         learning.parse_reference([f"sac={tmp_path}", f"sac={tmp_path}"], ALGOS, out)
+    # a labelled arm is only ever read from earlier runs, and its name is ALGO@LABEL
+    with pytest.raises(SystemExit, match="'sac@base': a labelled arm is read from earlier runs"):
+        learning.parse_reference([], [*ALGOS, "sac@base"], out)
+    for algo in ("@base", "sac@", "sac@a@b"):
+        with pytest.raises(SystemExit, match="a labelled arm is ALGO@LABEL"):
+            learning.parse_reference([f"{algo}={tmp_path}"], [*ALGOS, algo], out)
 
 
 def test_a_run_with_model_selection_reports_its_selected_policy(tmp_path):

@@ -121,10 +121,8 @@ class Run:
 
     @property
     def label(self) -> str:
-        """What the summaries call the run: its directory's name, or ``<algo>@<label>_s<seed>`` for a
-        labelled reference arm (``--reference dreamer-sac@base=DIR``), whose directory has the plain name."""
-        if LABEL_SEP not in self.algo:
-            return self.name
+        """What the summaries call the run: ``<algo>_s<seed>`` (``<algo>`` in the legacy layout), its
+        directory's name except for a labelled reference arm (``dreamer-sac@base_s0`` in ``dreamer-sac_s0``)."""
         return self.algo if self.legacy else f"{self.algo}_s{self.seed}"
 
     @property

@@ -119,3 +119,16 @@ def test_every_preset_keeps_the_papers_real_targets_and_tau():
     # the switch is one --set away
     cfg = resolve("dreamer-sac", "cpu", ["sac.tau=0.05", "dreamer_sac.real_nstep=10"])
     assert (cfg.dreamer_sac.real_nstep, cfg.sac.tau) == (10, 0.05)
+
+
+def test_random_starts_are_dreamer_sacs_cpu_preset_only():
+    """Issue 12 (2026-12-20): the cpu preset of Dreamer-SAC starts a quarter of its training resets
+    at a random point of the route (3 seeds on the AMD EPYC: 285.7 / 82% against 243.8 / 61%); the
+    baselines were not screened with it and every other preset keeps the paper's starts."""
+    for algo in ALGOS:
+        for preset in ("cpu", "paper", "debug"):
+            want = 0.25 if (algo, preset) == ("dreamer-sac", "cpu") else 0.0
+            assert resolve(algo, preset).env.random_start == want, (algo, preset)
+    # a --set comes after the per-algorithm block: the paper's starts are one flag away
+    assert resolve("dreamer-sac", "cpu", ["env.random_start=0"]).env.random_start == 0.0
+    assert resolve("sac", "cpu", ["env.random_start=0.25"]).env.random_start == 0.25

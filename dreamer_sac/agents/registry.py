@@ -109,8 +109,13 @@ def _ppo(cfg, device, shape):
 # The cpu preset keeps the paper's 1-step real targets and tau 0.005 for Dreamer-SAC too: 10-step real
 # targets with tau 0.05 fixed a stopping checkpoint in a critic refit but, trained with from the
 # start, gave 98.4 (2% arrivals) at 60 minutes against 284.5 (benchmarks/results/learning_cpu/README.md)
+# Issue 12 (2026-12-20): a quarter of Dreamer-SAC's cpu training resets start at a random point of the
+# route (env.random_start; val and test always start at the beginning). 60 minutes on the 2-core AMD
+# EPYC (fp32), 3 seeds: 285.7 [259.2, 306.0] test return, 82% arrivals, against 243.8 / 61% without
+# (benchmarks/results/learning_cpu/README.md). Dreamer-SAC only: the baselines were not screened with it.
 register(AlgoSpec("dreamer-sac", _dreamer_sac, "SAC on world-model latents, real + imagined (the paper's method)",
-                  world_model=True, live_keys=("dreamer_sac.real_nstep", "dreamer_sac.horizon", "sac.tau")))
+                  world_model=True, live_keys=("dreamer_sac.real_nstep", "dreamer_sac.horizon", "sac.tau"),
+                  presets={"cpu": {"env": {"random_start": 0.25}}}))
 register(AlgoSpec("dreamerv3", _dreamerv3, "DreamerV3 actor-critic on the same world model", world_model=True))
 register(AlgoSpec("sac", _sac, "model-free SAC on the same encoder",
                   # SAC steps ~2.2x faster than Dreamer-SAC on 2 cores: validating every 6,000 env steps from

@@ -22,7 +22,7 @@ checkpoints on the 50 test scenarios right after its training (before the next o
 Runs: ``OUT/<algo>_s<seed>/`` with ``--seeds``; without it one run per algorithm in ``OUT/<algo>/``
 (the config's seed 0: the layout of the earlier results). The order is seed by seed, the algorithms
 of one seed next to each other. ``--set`` applies to every run, ``--set-algo ALGO:KEY=VALUE`` to one
-algorithm's runs. The wall-clock budget ends every run (``train.total_steps`` is set out of reach).
+algorithm's runs (not to a ``--reference`` arm, which never trains here: that is an error). The wall-clock budget ends every run (``train.total_steps`` is set out of reach).
 
 Per run two small files beside its (git-ignored) directory are what survives a session:
 ``OUT/<run>.train.json``, the training record (the command, the git commit of this checkout with a
@@ -311,8 +311,10 @@ def train_command(run: Run, minutes: float, checkpoint_every: int, sets: Sequenc
     return cli(*args)
 
 
-def parse_algo_sets(specs: Sequence[str], algos: Sequence[str]) -> Dict[str, List[str]]:
-    """``["dreamer-sac:KEY=VALUE", ...]`` -> ``{"dreamer-sac": ["KEY=VALUE", ...], "sac": []}``."""
+def parse_algo_sets(specs: Sequence[str], algos: Sequence[str],
+                    reference: Sequence[str] = ()) -> Dict[str, List[str]]:
+    """``["dreamer-sac:KEY=VALUE", ...]`` -> ``{"dreamer-sac": ["KEY=VALUE", ...], "sac": []}``.
+    An arm in ``reference`` is never trained here, so a setting for it is refused, not ignored."""
     out: Dict[str, List[str]] = {a: [] for a in algos}
     for spec in specs:
         algo, sep, kv = spec.partition(":")
@@ -320,6 +322,9 @@ def parse_algo_sets(specs: Sequence[str], algos: Sequence[str]) -> Dict[str, Lis
             raise SystemExit(f"--set-algo {spec!r}: expected ALGO:KEY=VALUE")
         if algo not in out:
             raise SystemExit(f"--set-algo {spec!r}: {algo!r} is not one of --algos {' '.join(algos)}")
+        if algo in reference:
+            raise SystemExit(f"--set-algo {spec!r}: {algo} is a --reference arm, read from another "
+                             "measurement's files and never trained here, so the setting would have no effect")
         out[algo].append(kv)
     return out
 
@@ -896,9 +901,9 @@ def main(argv=None) -> None:
         raise SystemExit("--skip-train and --train-only together do nothing")
     if args.seeds is not None and len(set(args.seeds)) != len(args.seeds):
         raise SystemExit(f"--seeds {args.seeds}: a seed twice")
-    algo_sets = parse_algo_sets(args.set_algo, args.algos)
     out = Path(args.out)
     reference = parse_reference(args.reference, args.algos, out)
+    algo_sets = parse_algo_sets(args.set_algo, args.algos, reference)
     runs = plan_runs(out, args.algos, args.seeds, reference)
     if args.dry_run:
         _print_plan(args, runs)

@@ -200,6 +200,10 @@ def test_train_command_overrides(tmp_path):
     for bad in (["ppo:x=1"], ["dreamer-sac=x"], ["sac:novalue"]):
         with pytest.raises(SystemExit):
             learning.parse_algo_sets(bad, ALGOS)
+    # a reference arm never trains here: a setting for it is an error, not silently dropped
+    with pytest.raises(SystemExit, match="reference arm"):
+        learning.parse_algo_sets(["sac:train.train_ratio=0.5"], ALGOS, reference={"sac": tmp_path})
+    assert learning.parse_algo_sets(["dreamer-sac:x=1"], ALGOS, reference={"sac": tmp_path})["sac"] == []
 
 
 def test_evaluation_jobs_only_missing_spaced_checkpoints(tmp_path):

@@ -22,7 +22,8 @@ checkpoints on the 50 test scenarios right after its training (before the next o
 Runs: ``OUT/<algo>_s<seed>/`` with ``--seeds``; without it one run per algorithm in ``OUT/<algo>/``
 (the config's seed 0: the layout of the earlier results). The order is seed by seed, the algorithms
 of one seed next to each other. ``--set`` applies to every run, ``--set-algo ALGO:KEY=VALUE`` to one
-algorithm's runs (not to a ``--reference`` arm, which never trains here: that is an error). The wall-clock budget ends every run (``train.total_steps`` is set out of reach).
+algorithm's runs (not to a ``--reference`` arm, which never trains here: that is an error). The
+wall-clock budget ends every run (``train.total_steps`` is set out of reach).
 
 Per run two small files beside its (git-ignored) directory are what survives a session:
 ``OUT/<run>.train.json``, the training record (the command, the git commit of this checkout with a
@@ -78,7 +79,7 @@ import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Collection, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -312,7 +313,7 @@ def train_command(run: Run, minutes: float, checkpoint_every: int, sets: Sequenc
 
 
 def parse_algo_sets(specs: Sequence[str], algos: Sequence[str],
-                    reference: Sequence[str] = ()) -> Dict[str, List[str]]:
+                    reference: Collection[str] = ()) -> Dict[str, List[str]]:
     """``["dreamer-sac:KEY=VALUE", ...]`` -> ``{"dreamer-sac": ["KEY=VALUE", ...], "sac": []}``.
     An arm in ``reference`` is never trained here, so a setting for it is refused, not ignored."""
     out: Dict[str, List[str]] = {a: [] for a in algos}

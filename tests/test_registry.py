@@ -132,3 +132,18 @@ def test_random_starts_are_dreamer_sacs_cpu_preset_only():
     # a --set comes after the per-algorithm block: the paper's starts are one flag away
     assert resolve("dreamer-sac", "cpu", ["env.random_start=0"]).env.random_start == 0.0
     assert resolve("sac", "cpu", ["env.random_start=0.25"]).env.random_start == 0.25
+
+
+def test_world_model_lr_3e4_is_dreamer_sacs_cpu_preset_only():
+    """Issue 12, cause 4 (2026-12-21): Dreamer-SAC's cpu preset trains its world model at 3e-4 (3 seeds
+    on the AMD EPYC, pre-registered rule in final_wmlr3e4_6c8a999/plan.md); the paper's 1e-4 stays for
+    every other (algorithm, preset), the DreamerV3 baseline's cpu preset included (not screened)."""
+    for algo in ALGOS:
+        for preset in ("cpu", "paper", "debug"):
+            want = 3e-4 if (algo, preset) == ("dreamer-sac", "cpu") else 1e-4
+            assert resolve(algo, preset).world_model.lr == want, (algo, preset)
+    # the block only sets the learning rate: the world model's sizes stay the cpu preset's
+    assert resolve("dreamer-sac", "cpu").world_model.cnn_depth == resolve("dreamerv3", "cpu").world_model.cnn_depth == 16
+    # a --set comes after the per-algorithm block: the paper's rate is one flag away
+    assert resolve("dreamer-sac", "cpu", ["world_model.lr=1e-4"]).world_model.lr == 1e-4
+    assert resolve("dreamerv3", "cpu", ["world_model.lr=3e-4"]).world_model.lr == 3e-4

@@ -113,9 +113,15 @@ def _ppo(cfg, device, shape):
 # route (env.random_start; val and test always start at the beginning). 60 minutes on the 2-core AMD
 # EPYC (fp32), 3 seeds: 285.7 [259.2, 306.0] test return, 82% arrivals, against 243.8 / 61% without
 # (benchmarks/results/learning_cpu/README.md). Dreamer-SAC only: the baselines were not screened with it.
+# Issue 12, cause 4 (2026-12-21): the cpu preset makes 1/4 of the paper's world-model updates per env
+# step, each on half the rows, so its world model learns at 3e-4 (the paper and the other presets: 1e-4).
+# 60 minutes on the same AMD EPYC, 3 seeds, pre-registered rule (final_wmlr3e4_6c8a999/plan.md): 306.4
+# [303.1, 312.7] test return, 94% arrivals, 6% crashes, against 285.7 / 82% / 18% at 1e-4
+# (benchmarks/results/learning_cpu/README.md). Dreamer-SAC only: the DreamerV3 baseline shares the
+# world model but was not screened with it.
 register(AlgoSpec("dreamer-sac", _dreamer_sac, "SAC on world-model latents, real + imagined (the paper's method)",
                   world_model=True, live_keys=("dreamer_sac.real_nstep", "dreamer_sac.horizon", "sac.tau"),
-                  presets={"cpu": {"env": {"random_start": 0.25}}}))
+                  presets={"cpu": {"env": {"random_start": 0.25}, "world_model": {"lr": 3e-4}}}))
 register(AlgoSpec("dreamerv3", _dreamerv3, "DreamerV3 actor-critic on the same world model", world_model=True))
 register(AlgoSpec("sac", _sac, "model-free SAC on the same encoder",
                   # SAC steps ~2.2x faster than Dreamer-SAC on 2 cores: validating every 6,000 env steps from

@@ -125,6 +125,11 @@ class SequenceBatch:
             raise KeyError(f"SequenceBatch.replace: unknown columns {unknown}; columns are {list(cols)}")
         return SequenceBatch(**{**cols, **changes})
 
+    def time_slice(self, start: int, stop: Optional[int] = None) -> "SequenceBatch":
+        """Rows ``[start, stop)`` of every segment, every column alike (views, no copy): the
+        burn-in split of a sampled segment (``train.burn_in``, :meth:`WorldModel.loss`)."""
+        return SequenceBatch(**{k: v[:, start:stop] for k, v in self.as_dict().items()})
+
     def validate(self) -> None:
         """Shape checks at the module boundary, with messages naming the field."""
         B, T = self.shape

@@ -186,7 +186,7 @@ def test_actor_critic_updates_repeat_the_sac_step_on_one_world_model_batch(monke
     replay = filled_replay()
     wm_steps, sac_rows = [], []
     wm_step, sac_update = agent.world_model.train_step, agent.sac.update
-    monkeypatch.setattr(agent.world_model, "train_step", lambda batch: wm_steps.append(1) or wm_step(batch))
+    monkeypatch.setattr(agent.world_model, "train_step", lambda batch, **kw: wm_steps.append(1) or wm_step(batch, **kw))
     monkeypatch.setattr(agent.sac, "update", lambda rows: sac_rows.append(rows.critic_feat.clone()) or sac_update(rows))
     metrics = agent.update(replay)
     assert len(wm_steps) == 1 and len(sac_rows) == 3

@@ -161,6 +161,26 @@ def test_terminal_start_near_the_newest_row_is_moved_inside_and_keeps_both_rows(
         + ((starts <= 5) & (starts + seq >= 7)).sum() == 5000
 
 
+def test_terminal_starts_with_burn_in_place_the_terminal_row_after_it():
+    """train.burn_in = K: the terminal row takes the positions K .. T - 2 of the K + T rows equally
+    often (never a burn-in row, so it is trained), and burn_in 0 draws exactly as before."""
+    buf = make(capacity=30)
+    fill(buf, 6, length=6)  # terminal rows 19 and 33; held 12..41
+    K, seq = 3, 8
+    starts = buf.sample_terminal_starts(20000, seq, burn_in=K)
+    assert starts.min() >= buf.oldest and (starts + seq).max() <= buf.total_added
+    pos = np.concatenate([e - starts[(starts <= e) & (starts + seq >= e + 2)] for e in (19, 33)])
+    assert pos.size == 20000  # one terminal row in every segment
+    counts = np.bincount(pos, minlength=seq - 1)
+    assert counts[:K].sum() == 0 and (counts[K:] > 0.85 * 20000 / (seq - 1 - K)).all()
+    a, c = make(capacity=30, seed=5), make(capacity=30, seed=5)
+    fill(a, 6), fill(c, 6)
+    assert (a.sample_terminal_starts(50, seq) == c.sample_terminal_starts(50, seq, burn_in=0)).all()
+    assert buf.sample(4, seq, terminal_fraction=1.0, burn_in=K).terminated[:, K:].sum(1).tolist() == [1, 1, 1, 1]
+    with pytest.raises(ValueError, match="burn_in=7"):
+        buf.sample_terminal_starts(4, seq, burn_in=7)
+
+
 def test_sample_with_terminal_fraction_mixes_uniform_and_terminal_segments():
     buf = make(capacity=200)
     fill(buf, 20, length=6)  # 140 rows; 10 terminated episodes
@@ -355,12 +375,12 @@ def test_train_terminal_fraction_reaches_the_world_model_batches(algo):
     calls = []
 
     class Spy:
-        def sample(self, batch_size, seq_len, device, terminal_fraction=0.0):
-            calls.append((batch_size, seq_len, terminal_fraction))
+        def sample(self, batch_size, seq_len, device, terminal_fraction=0.0, burn_in=0):
+            calls.append((batch_size, seq_len, terminal_fraction, burn_in))
             raise StopIteration
 
     with pytest.raises(StopIteration):
         agent.world_model_step(Spy())
-    assert calls == [(cfg.train.batch_size, cfg.train.seq_len, 0.5)]
+    assert calls == [(cfg.train.batch_size, cfg.train.seq_len, 0.5, 0)]
     with pytest.raises(ConfigError, match="terminal_fraction"):
         dreamer_sac.make_config(algo, "debug", ["train.terminal_fraction=1.5"])

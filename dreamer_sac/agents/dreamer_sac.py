@@ -174,10 +174,10 @@ class DreamerSACAgent(WorldModelAgent):
 
     def __init__(self, wm_cfg: WorldModelConfig, sac_cfg: SACConfig, cfg: DreamerSACConfig,
                  image_shape, vector_dim: int, action_dim: int, batch_size: int, seq_len: int, device,
-                 reward_parts=None, terminal_fraction: float = 0.0):
+                 reward_parts=None, terminal_fraction: float = 0.0, burn_in: int = 0):
         cfg.validate()
         super().__init__(wm_cfg, image_shape, vector_dim, action_dim, batch_size, seq_len, device, reward_parts,
-                         terminal_fraction)
+                         terminal_fraction, burn_in)
         self.cfg = cfg
         self.sac = SAC(sac_cfg, self.world_model.feature_dim, action_dim)
         self.to(self.device)

@@ -198,10 +198,10 @@ class DreamerV3Agent(WorldModelAgent):
 
     def __init__(self, wm_cfg: WorldModelConfig, cfg: DreamerV3Config, image_shape, vector_dim: int,
                  action_dim: int, batch_size: int, seq_len: int, device, reward_parts=None,
-                 terminal_fraction: float = 0.0):
+                 terminal_fraction: float = 0.0, burn_in: int = 0):
         cfg.validate()  # (critic_bins >= 2, units >= 1, layers >= 0 among the fields' ranges)
         super().__init__(wm_cfg, image_shape, vector_dim, action_dim, batch_size, seq_len, device, reward_parts,
-                         terminal_fraction)
+                         terminal_fraction, burn_in)
         self.cfg = cfg
         F = self.world_model.feature_dim
         self.actor = BoundedNormalActor(F, action_dim, cfg.units, cfg.layers, cfg.min_std, cfg.max_std)

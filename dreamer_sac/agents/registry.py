@@ -83,7 +83,7 @@ def _dreamer_sac(cfg, device, shape):
 
     return DreamerSACAgent(cfg.world_model, cfg.sac, cfg.dreamer_sac, batch_size=cfg.train.batch_size,
                            seq_len=cfg.train.seq_len, device=device, reward_parts=cfg.env.reward_parts,
-                           terminal_fraction=cfg.train.terminal_fraction, **shape)
+                           terminal_fraction=cfg.train.terminal_fraction, burn_in=cfg.train.burn_in, **shape)
 
 
 def _dreamerv3(cfg, device, shape):
@@ -91,7 +91,7 @@ def _dreamerv3(cfg, device, shape):
 
     return DreamerV3Agent(cfg.world_model, cfg.dreamerv3, batch_size=cfg.train.batch_size,
                           seq_len=cfg.train.seq_len, device=device, reward_parts=cfg.env.reward_parts,
-                          terminal_fraction=cfg.train.terminal_fraction, **shape)
+                          terminal_fraction=cfg.train.terminal_fraction, burn_in=cfg.train.burn_in, **shape)
 
 
 def _sac(cfg, device, shape):

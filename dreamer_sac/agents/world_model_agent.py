@@ -61,10 +61,13 @@ class WorldModelAgent(Agent):
     """
 
     def __init__(self, wm_cfg: WorldModelConfig, image_shape, vector_dim: int, action_dim: int, batch_size: int,
-                 seq_len: int, device, reward_parts=None, terminal_fraction: float = 0.0):
+                 seq_len: int, device, reward_parts=None, terminal_fraction: float = 0.0, burn_in: int = 0):
         super().__init__(device)
         self.batch_size, self.seq_len = int(batch_size), int(seq_len)
         self.terminal_fraction = float(terminal_fraction)  # train.terminal_fraction (SequenceReplay.sample)
+        self.burn_in = int(burn_in)  # train.burn_in: rows sampled before each segment to warm up the filter
+        if self.burn_in < 0:
+            raise ValueError(f"burn_in must be >= 0, got {burn_in}")
         self.action_dim = int(action_dim)
         # one reward head per part the environment declares (None: the paper's three)
         self.world_model = WorldModel(wm_cfg, tuple(image_shape), vector_dim, action_dim,
@@ -118,9 +121,15 @@ class WorldModelAgent(Agent):
     def world_model_step(self, replay) -> Tuple[SequenceBatch, RSSMState, Dict[str, float]]:
         """Steps 1-2 of every world-model agent's iteration: sample B x T real rows, one
         world-model update; returns (batch, detached posterior states (B, T), metrics). Shared by
-        Dreamer-SAC and the DreamerV3 baseline so both train the world model identically."""
+        Dreamer-SAC and the DreamerV3 baseline so both train the world model identically.
+
+        With ``train.burn_in`` = K the replay gives K + T rows per segment, the world model filters
+        the first K without loss (``WorldModel.loss``), and the batch returned is the last T rows,
+        aligned with the posteriors: the actor-critic never sees the burn-in rows."""
+        K = self.burn_in
         with timing.phase("sample"):
-            batch = replay.sample(self.batch_size, self.seq_len, self.device, terminal_fraction=self.terminal_fraction)
+            batch = replay.sample(self.batch_size, K + self.seq_len, self.device,
+                                  terminal_fraction=self.terminal_fraction, burn_in=K)
         with timing.phase("world_model"):
-            posterior, metrics = self.world_model.train_step(batch)
-        return batch, posterior, metrics
+            posterior, metrics = self.world_model.train_step(batch, burn_in=K)
+        return (batch.time_slice(K) if K else batch), posterior, metrics

@@ -295,7 +295,7 @@ class SequenceReplay(ChunkPersistence):
         self._term_cache = (self._total, rows)
         return rows
 
-    def sample_terminal_starts(self, batch_size: int, seq_len: int) -> np.ndarray:
+    def sample_terminal_starts(self, batch_size: int, seq_len: int, burn_in: int = 0) -> np.ndarray:
         """Absolute starts of ``batch_size`` valid segments of ``seq_len`` rows that each hold a
         terminated transition row e and its final observation e + 1.
 
@@ -304,31 +304,38 @@ class SequenceReplay(ChunkPersistence):
         segment would place it; a start that would leave the held range is moved back inside it,
         which keeps both rows in the segment (a segment never holds fewer than the two). With no
         terminal row held yet the starts are uniform (:meth:`sample_starts`).
+
+        ``burn_in`` = K > 0: the segment's first K rows are burn-in (``train.burn_in``), so the
+        position is drawn from K .. T - 2 instead and a start is kept at or after ``oldest``; only a
+        terminal row among the first K held rows can then land in the burn-in.
         """
         rows = self.terminal_rows()
         if len(rows) == 0:
             return self.sample_starts(batch_size, seq_len)
-        if seq_len < 2:
-            raise ValueError(f"seq_len must be >= 2 to hold a terminal transition and its final row, got {seq_len}")
+        if seq_len - burn_in < 2 or burn_in < 0:
+            raise ValueError(f"seq_len must be >= burn_in + 2 to hold a terminal transition and its final row "
+                             f"after the burn-in, got seq_len={seq_len}, burn_in={burn_in}")
         if self._size < seq_len:
             raise ValueError(f"replay holds {self._size} rows, need at least seq_len={seq_len}")
         e = rows[self._rng.integers(0, len(rows), size=batch_size)]
-        pos = self._rng.integers(0, seq_len - 1, size=batch_size)
+        pos = self._rng.integers(burn_in, seq_len - 1, size=batch_size)
         return np.clip(e - pos, self.oldest, self._total - seq_len)
 
     def sample(self, batch_size: int, seq_len: int, device: Union[str, torch.device] = "cpu",
-               terminal_fraction: float = 0.0) -> SequenceBatch:
+               terminal_fraction: float = 0.0, burn_in: int = 0) -> SequenceBatch:
         """B segments of T consecutive rows, start uniform over all valid starts. Shapes as SequenceBatch.
 
         ``terminal_fraction`` > 0: the last ``round(B * terminal_fraction)`` segments each hold a
         terminated transition (:meth:`sample_terminal_starts`), the others stay uniform.
+        ``burn_in``: how many of the T rows are burn-in (``train.burn_in``; the terminal
+        segments place their terminal row after them); T counts them.
         """
         if not 0.0 <= float(terminal_fraction) <= 1.0:
             raise ValueError(f"terminal_fraction must be in [0, 1], got {terminal_fraction}")
         n_term = int(round(batch_size * float(terminal_fraction)))
         if n_term == 0:
             return self.gather(self.sample_starts(batch_size, seq_len), seq_len, device)
-        starts = self.sample_terminal_starts(n_term, seq_len)
+        starts = self.sample_terminal_starts(n_term, seq_len, burn_in)
         if n_term < batch_size:
             starts = np.concatenate([self.sample_starts(batch_size - n_term, seq_len), starts])
         return self.gather(starts, seq_len, device)

@@ -26,6 +26,13 @@ class TrainConfig:
                                        "0.25 = one iteration every 4 steps; 2 = two per step."})
     batch_size: int = field(default=16, metadata={"range": ">= 1", "help": "Replay segments per iteration B (paper: 16)."})
     seq_len: int = field(default=32, metadata={"range": ">= 2", "help": "Segment length T (paper: 32)."})
+    burn_in: int = field(
+        default=0, metadata={"range": ">= 0", "help": "Burn-in rows K sampled before each world-model segment: the RSSM "
+                                          "filters them without gradient or loss and the T trained rows continue "
+                                          "from their last state instead of starting fresh, so every imagination "
+                                          "start and real SAC row has >= K rows of context. Costs K encoder + "
+                                          "recurrence rows per segment, forward only. 0 = the paper (segments "
+                                          "start fresh). Applies to both world-model agents (docs/world_model.md)."})
     terminal_fraction: float = field(
         default=0.0, metadata={"range": "[0, 1]", "help": "Share of the B replay segments of a world-model update drawn so that "
                                            "each holds a terminated transition (collision, out of road, arrival) "
@@ -99,5 +106,6 @@ class TrainConfig:
 
         parse_schedule(self.schedule)  # the form of each entry; the keys are checked by Config.validate
         check_fields(self)  # choices and ranges of the fields' metadata (seq_len >= 2: a real transition needs two rows)
-        if self.replay_capacity is not None and self.replay_capacity < self.seq_len * 2:
-            raise ConfigError(f"train.replay_capacity={self.replay_capacity}: must hold at least 2 segments")
+        if self.replay_capacity is not None and self.replay_capacity < (self.burn_in + self.seq_len) * 2:
+            raise ConfigError(f"train.replay_capacity={self.replay_capacity}: must hold at least 2 segments of "
+                              f"train.burn_in + train.seq_len = {self.burn_in + self.seq_len} rows")

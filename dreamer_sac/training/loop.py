@@ -485,7 +485,7 @@ class Trainer:
                 acc.add(self._guarded_update())
                 counters["updates"] += 1
             return time.perf_counter() - t0
-        if step < self.prefill or len(self.replay) < tcfg.seq_len + 1:
+        if step < self.prefill or len(self.replay) < tcfg.burn_in + tcfg.seq_len + 1:
             return 0.0
         due = math.floor((step - self.prefill + 1) * tcfg.train_ratio + 1e-9)
         while counters["updates"] + counters["skipped_updates"] < due:

@@ -176,6 +176,16 @@ class WorldModel(nn.Module):
     #                    the segment's last row has no s_{t+1} in the segment and trains no head)
     #
     # Row 0 of every segment is treated as is_first (each sampled segment starts fresh).
+    #
+    # Burn-in (train.burn_in = K > 0; the paper: 0): the sampled segment has K + T rows. Rows
+    # 0..K-1 are only filtered (encoder + posterior recurrence, no gradient, no loss); rows
+    # K..K+T-1 are the segment above, but their filter continues from the last burn-in state
+    # s_{K-1} with prev action a_{K-1} instead of resetting (row K still resets where is_first):
+    #
+    #   row          :  0 .. K-1                    | K        K+1   ...  K+T-1
+    #   filtered     :  s_0 .. s_{K-1} (no_grad)    | s_K      s_{K+1} ... (from s_{K-1}, a_{K-1})
+    #   losses       :  none                        | decoder, KL, heads as above
+    #   returned     :  none                        | the (B, T) posteriors, the T rows of the batch
     def observe(self, image: torch.Tensor, vector: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor,
                 sample: bool = True) -> Tuple[RSSMState, RSSMState]:
         """Posterior and prior states over a (B, T) segment (batch shape (B, T) each).
@@ -268,10 +278,29 @@ class WorldModel(nn.Module):
     # ------------------------------------------------------------------------------------------
     # loss / training
     # ------------------------------------------------------------------------------------------
-    def _loss(self, batch: SequenceBatch, sample: bool = True):
+    @torch.no_grad()
+    def _burn_in_state(self, context: SequenceBatch, sample: bool) -> Tuple[RSSMState, torch.Tensor]:
+        """The filter over the burn-in rows (see the alignment above): the posterior state of their
+        last row (batch (B,)) and its action (B, A), where the trained rows continue from."""
+        post, _ = self.observe(context.image, context.vector, context.action, context.is_first, sample=sample)
+        return post[:, -1], context.action[:, -1].to(self.device, torch.float32)
+
+    def _split_burn_in(self, batch: SequenceBatch, burn_in: int, sample: bool):
+        """(the trained rows, the state and prev action they continue from) of a segment whose first
+        ``burn_in`` rows are burn-in; (batch, None, None) without burn-in."""
+        burn_in = int(burn_in)
+        if burn_in == 0:
+            return batch, None, None
+        T = batch.shape[1]
+        if not 0 < burn_in < T:
+            raise ValueError(f"burn_in={burn_in} must leave rows to train on: the segment has {T} rows")
+        state, prev_action = self._burn_in_state(batch.time_slice(0, burn_in), sample)
+        return batch.time_slice(burn_in), state, prev_action
+
+    def _loss(self, batch: SequenceBatch, sample: bool = True, burn_in: int = 0):
         cfg = self.cfg
         dev = self.device
-        b = batch.to(dev)
+        b, start, start_action = self._split_burn_in(batch.to(dev), burn_in, sample)
         # the scaled image is both the encoder's input and the decoder's target: convert it once,
         # channels-last (the layout the convs use and the decoder's output has; the uint8 copy is cheap)
         image = b.image
@@ -281,7 +310,8 @@ class WorldModel(nn.Module):
             flat = flat.contiguous(memory_format=torch.channels_last)
         target = preprocess_image(flat).reshape(image.shape)  # (B, T, C, H, W), channels-last strides
         embed = torch.cat([self.image_encoder(target), self.vector_encoder(b.vector.to(torch.float32))], -1)
-        post, prior = self.rssm.observe(embed, b.action.float(), b.is_first, sample=sample)
+        post, prior = self.rssm.observe(embed, b.action.float(), b.is_first, state=start, prev_action=start_action,
+                                        sample=sample)
         feat = self.feature(post)
         # gradient routing (ablations A5/A6): a group not in grad_heads reads a detached feature
         inp = {g: (feat if g in cfg.grad_heads else feat.detach()) for g in GRAD_HEAD_GROUPS}
@@ -355,8 +385,11 @@ class WorldModel(nn.Module):
         vals = torch.stack([mt[k].detach().float().reshape(()) for k in keys]).tolist()
         return dict(zip(keys, vals))
 
-    def loss(self, batch: SequenceBatch, sample: bool = True) -> Tuple[Dict[str, torch.Tensor], RSSMState, Dict[str, float]]:
-        """World-model losses on a (B, T) SequenceBatch.
+    def loss(self, batch: SequenceBatch, sample: bool = True,
+             burn_in: int = 0) -> Tuple[Dict[str, torch.Tensor], RSSMState, Dict[str, float]]:
+        """World-model losses on a (B, T) SequenceBatch (its first ``burn_in`` rows only warm up
+        the filter: losses and posterior are over the other T - burn_in rows; see ``observe``'s
+        comment).
 
         Returns ``(losses, posterior, metrics)``: ``losses`` maps image, vector, each reward part
         (r_eff, r_lane, r_term by default), cont, kl_dyn, kl_rep (each already multiplied by its config scale) and total
@@ -364,20 +397,21 @@ class WorldModel(nn.Module):
         ``metrics`` are python floats.
         """
         with autocast(self.precision, self.device):
-            losses, post, mt = self._loss(batch, sample)
+            losses, post, mt = self._loss(batch, sample, burn_in)
         return losses, post, self._to_floats(mt)
 
-    def train_step(self, batch: SequenceBatch) -> Tuple[RSSMState, Dict[str, float]]:
+    def train_step(self, batch: SequenceBatch, burn_in: int = 0) -> Tuple[RSSMState, Dict[str, float]]:
         """One Adam step on the world-model loss (grad-norm clipped at cfg.grad_clip).
 
-        Returns the detached posterior states (B, T) (the starts for imagination / SAC inputs)
-        and float metrics, including ``grad_norm`` (before clipping).
+        Returns the detached posterior states (B, T - burn_in) (the starts for imagination / SAC
+        inputs) and float metrics, including ``grad_norm`` (before clipping). ``burn_in``: see
+        :meth:`loss`.
         """
         self.optimizer.zero_grad(set_to_none=True)
         # forward under the compute precision (bf16 autocast: convs / Linear in bf16, every loss
         # term float32); backward outside autocast, as torch.autocast prescribes
         with autocast(self.precision, self.device):
-            losses, post, mt = self._loss(batch)
+            losses, post, mt = self._loss(batch, burn_in=burn_in)
         losses["total"].backward()
         params = [p for g in self.optimizer.param_groups for p in g["params"]]
         mt["grad_norm"] = clip_grad_norm(params, self.cfg.grad_clip)  # <= 0: measured, not clipped

@@ -147,3 +147,19 @@ def test_world_model_lr_3e4_is_dreamer_sacs_cpu_preset_only():
     # a --set comes after the per-algorithm block: the paper's rate is one flag away
     assert resolve("dreamer-sac", "cpu", ["world_model.lr=1e-4"]).world_model.lr == 1e-4
     assert resolve("dreamerv3", "cpu", ["world_model.lr=3e-4"]).world_model.lr == 3e-4
+
+
+def test_image_48_is_dreamer_sacs_cpu_preset_only():
+    """Issue 12, cause 4 (2026-12-21): Dreamer-SAC's cpu preset sees a 48x48 image (3 seeds on the AMD
+    EPYC, pre-registered rule in final_img48_030b857/plan.md); the other algorithms' cpu preset keeps
+    64, the paper preset 84 and the debug preset 32."""
+    for algo in ALGOS:
+        for preset, size in (("cpu", 64), ("paper", 84), ("debug", 32)):
+            want = 48 if (algo, preset) == ("dreamer-sac", "cpu") else size
+            assert resolve(algo, preset).env.image_size == want, (algo, preset)
+    # the per-algorithm block adds the key: the random starts beside it stay
+    assert resolve("dreamer-sac", "cpu").env.random_start == 0.25
+    # the view stays 60 m wide: only the pixel count changes
+    assert resolve("dreamer-sac", "cpu").env.topdown_range == resolve("sac", "cpu").env.topdown_range
+    # a --set comes after the per-algorithm block: 64x64 is one flag away
+    assert resolve("dreamer-sac", "cpu", ["env.image_size=64"]).env.image_size == 64

@@ -119,9 +119,15 @@ def _ppo(cfg, device, shape):
 # [303.1, 312.7] test return, 94% arrivals, 6% crashes, against 285.7 / 82% / 18% at 1e-4
 # (benchmarks/results/learning_cpu/README.md). Dreamer-SAC only: the DreamerV3 baseline shares the
 # world model but was not screened with it.
+# Issue 12, cause 4 (2026-12-21): Dreamer-SAC's cpu preset sees a 48x48 top-down image (the view stays
+# 60 m wide). The world-model update costs ~0.33 s instead of ~0.50 s, so the hour holds ~27,000 env
+# steps instead of ~21,000. 60 minutes on the same AMD EPYC, 3 seeds, pre-registered rule
+# (final_img48_030b857/plan.md): 303.6 [300.8, 306.1] test return, 93% arrivals, 4% crashes, against
+# 306.4 / 94% / 6% at 64x64: a tie at equal wall time, at 1.5x less compute per env step
+# (benchmarks/results/learning_cpu/README.md). Dreamer-SAC only: the baselines keep 64x64 (not screened).
 register(AlgoSpec("dreamer-sac", _dreamer_sac, "SAC on world-model latents, real + imagined (the paper's method)",
                   world_model=True, live_keys=("dreamer_sac.real_nstep", "dreamer_sac.horizon", "sac.tau"),
-                  presets={"cpu": {"env": {"random_start": 0.25}, "world_model": {"lr": 3e-4}}}))
+                  presets={"cpu": {"env": {"random_start": 0.25, "image_size": 48}, "world_model": {"lr": 3e-4}}}))
 register(AlgoSpec("dreamerv3", _dreamerv3, "DreamerV3 actor-critic on the same world model", world_model=True))
 register(AlgoSpec("sac", _sac, "model-free SAC on the same encoder",
                   # SAC steps ~2.2x faster than Dreamer-SAC on 2 cores: validating every 6,000 env steps from

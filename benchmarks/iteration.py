@@ -249,12 +249,20 @@ def fill_replay(replay, rows: int, seed: int = 0, episode_len: int = 200):
     )
 
 
+def random_replay(env, seed: int = 0, rows: int = 3000):
+    """A replay of ``rows`` random rows (``fill_replay``) in the layout of an ``EnvConfig``."""
+    from dreamer_sac.replay import SequenceReplay
+
+    replay = SequenceReplay(rows, env.image_shape, env.vector_dim, env.action_dim, seed=seed)
+    fill_replay(replay, rows, seed)
+    return replay
+
+
 def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), device: str = "cpu"):
     import torch
 
     from dreamer_sac.agents import make_agent
     from dreamer_sac.presets import resolve
-    from dreamer_sac.replay import SequenceReplay
     from dreamer_sac.utils import timing
 
     torch.set_num_threads(threads)
@@ -264,8 +272,7 @@ def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), devi
     for v in variants:
         VARIANTS[v](agent)
     env = cfg.env
-    replay = SequenceReplay(3000, env.image_shape, env.vector_dim, env.action_dim, seed=seed)
-    fill_replay(replay, 3000, seed)
+    replay = random_replay(env, seed)
 
     def step():
         timing.clear()

@@ -40,6 +40,32 @@ def test_iteration_benchmark_ab_counts_rows_and_phases(tmp_path):
 
 
 @pytest.mark.slow
+def test_wm_components_times_the_update_and_prices_encoder_and_decoder(tmp_path):
+    """Issue 12, cause 4: benchmarks/wm_components.py times the world-model update, the image
+    encoder and the image decoder at a preset's sizes (here debug at 16x16) and counts their
+    parameters; the decoder part sends a gradient into its input feature as the update does."""
+    sys.path.insert(0, str(BENCH))
+    import wm_components
+
+    out = tmp_path / "wm.json"
+    assert wm_components.main(["--preset", "debug", "--set", "env.image_size=16", "--threads", "1", "--rounds", "2",
+                               "--iters", "1", "--warmup", "0", "--out", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert set(d["parts"]) == {"world_model", "image_encoder", "image_decoder"}
+    for part in d["parts"].values():
+        assert part["n"] == 2 and 0 < part["min"] <= part["median"] <= part["max"]
+    assert d["parts"]["world_model"]["share"] == 1.0
+    assert d["image_shape"][-2:] == [16, 16] and d["rows"] == d["batch"] * d["seq"]
+    parts, info, (wm, feature) = wm_components.build("debug", ["env.image_size=16"], 1)
+    assert info["decoder_params"] == sum(p.numel() for p in wm.image_decoder.parameters()) > 0
+    assert info["encoder_params"] == sum(p.numel() for p in wm.image_encoder.parameters()) > 0
+    parts["image_decoder"]()
+    assert feature.grad is not None and feature.grad.abs().sum() > 0
+    assert all(p.grad is not None for p in wm.image_decoder.parameters())
+    with pytest.raises(SystemExit, match="--iters 0: must be >= 1"):
+        wm_components.main(["--preset", "debug", "--iters", "0"])
+
+
 def test_scaling_benchmark_imagined_rows_are_b_t_h(tmp_path):
     d = run_iteration(tmp_path, "--scaling", "--horizons", "0", "2", "3", "--batches", "2", "3")
     rows = {(r["horizon"], r["batch"]): r for r in d["rows"]}

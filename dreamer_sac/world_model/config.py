@@ -17,6 +17,7 @@ GRAD_HEAD_GROUPS: Tuple[str, ...] = ("decoder", "reward", "cont")
 class WorldModelConfig:
     # --- encoder / decoder -------------------------------------------------------------------
     cnn_depth: int = field(default=32, metadata={"range": ">= 1", "help": "CNN base depth; the 4 conv layers use depth*(1,2,4,8) channels (32,64,128,256)."})
+    decoder_depth: int = field(default=0, metadata={"range": ">= 0", "help": "Base depth of the image decoder's transposed convs, depth*(8,4,2,1) channels; 0 = cnn_depth (DreamerV3: the decoder mirrors the encoder)."})
     cnn_kernel: int = field(default=4, metadata={"range": ">= 1", "help": "Kernel size of every (transposed) conv layer; stride is 2."})
     mlp_units: int = field(default=256, metadata={"range": ">= 1", "help": "Hidden units of every MLP (vector encoder/decoder, reward/continue heads)."})
     mlp_layers: int = field(default=2, metadata={"range": ">= 0", "help": "Hidden layers (Linear-LayerNorm-SiLU) of every MLP."})

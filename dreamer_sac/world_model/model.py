@@ -93,7 +93,8 @@ class WorldModel(nn.Module):
         self.rssm = RSSM(cfg, self.embed_dim, self.action_dim)
         Fd = cfg.feature_dim
         # observation model p(o_t | s_t)
-        self.image_decoder = ImageDecoder(Fd, self.image_encoder, cfg.cnn_kernel, cfg.decoder_proj, U)
+        self.image_decoder = ImageDecoder(Fd, self.image_encoder, cfg.cnn_kernel, cfg.decoder_proj, U,
+                                          depth=cfg.decoder_depth or None)
         self.vector_decoder = VectorDecoder(Fd, self.vector_dim, U, L)
         # reward heads p(r | s_t, a_t) (Sec. 3.3) and continue head p(c | s_t, a_t); zero-init reward outputs
         # (built in declaration order: the paper's three give the parameter names and the

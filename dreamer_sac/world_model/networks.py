@@ -252,12 +252,16 @@ class ImageDecoder(nn.Module):
     Mirrors ``encoder``: project to the encoder's last map (8*depth, H4, W4), then 3 x
     [ConvTranspose(k=4, s=2, p=1) -> LayerNorm over channels -> SiLU] and an output
     ConvTranspose to C channels. ``output_padding`` of each layer is ``target - 2 * input``
-    (0 or 1) so each layer lands exactly on the encoder's size at that depth.
+    (0 or 1) so each layer lands exactly on the encoder's size at that depth. ``depth`` (the
+    config's ``world_model.decoder_depth``) gives the decoder its own channels, depth*(8, 4, 2, 1);
+    None mirrors the encoder's. The spatial sizes are always the encoder's.
     """
 
-    def __init__(self, feature_dim: int, encoder: ImageEncoder, kernel: int = 4, proj: str = "full", proj_units: int = 256):
+    def __init__(self, feature_dim: int, encoder: ImageEncoder, kernel: int = 4, proj: str = "full", proj_units: int = 256,
+                 depth: Optional[int] = None):
         super().__init__()
-        chans = list(encoder.channels)[::-1]  # 8d, 4d, 2d, d, C
+        # 8d, 4d, 2d, d, C: the encoder's channels mirrored, or those of its own base depth
+        chans = (list(encoder.channels)[::-1] if depth is None else [depth * m for m in (8, 4, 2, 1)] + [encoder.channels[0]])
         sizes = list(encoder.sizes)[::-1]  # smallest first, ..., (H, W)
         pad = kernel // 2 - 1
         self.first_shape = (chans[0], sizes[0][0], sizes[0][1])

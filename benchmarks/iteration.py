@@ -249,20 +249,14 @@ def fill_replay(replay, rows: int, seed: int = 0, episode_len: int = 200):
     )
 
 
-def random_replay(env, seed: int = 0, rows: int = 3000):
-    """A replay of ``rows`` random rows (``fill_replay``) in the layout of an ``EnvConfig``."""
-    from dreamer_sac.replay import SequenceReplay
-
-    replay = SequenceReplay(rows, env.image_shape, env.vector_dim, env.action_dim, seed=seed)
-    fill_replay(replay, rows, seed)
-    return replay
-
-
 def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), device: str = "cpu"):
+    """(agent, step, info, replay): Dreamer-SAC at ``preset`` + ``sets``, one timed iteration
+    ``step()`` on ``replay`` (3,000 random rows, :func:`fill_replay`), and the JSON-able ``info``."""
     import torch
 
     from dreamer_sac.agents import make_agent
     from dreamer_sac.presets import resolve
+    from dreamer_sac.replay import SequenceReplay
     from dreamer_sac.utils import timing
 
     torch.set_num_threads(threads)
@@ -272,7 +266,8 @@ def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), devi
     for v in variants:
         VARIANTS[v](agent)
     env = cfg.env
-    replay = random_replay(env, seed)
+    replay = SequenceReplay(3000, env.image_shape, env.vector_dim, env.action_dim, seed=seed)
+    fill_replay(replay, 3000, seed)
 
     def step():
         timing.clear()
@@ -294,7 +289,7 @@ def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), devi
             "device_name": torch.cuda.get_device_name(0) if agent.device.type == "cuda" else "cpu", "preset": preset, "sets": list(sets), "threads": torch.get_num_threads(), "params": counts, "variants": list(variants),
             "image_shape": list(env.image_shape), "vector_dim": env.vector_dim, "batch": cfg.train.batch_size,
             "seq": cfg.train.seq_len, "horizon": cfg.dreamer_sac.horizon, "decoder_proj": cfg.world_model.decoder_proj}
-    return agent, step, info
+    return agent, step, info, replay
 
 
 def serve(step, info, warmup: int):
@@ -640,7 +635,7 @@ def scaling(args):
     import torch
 
     settings = [("H", h, args.batch) for h in args.horizons] + [("B", args.horizon, b) for b in args.batches if b != args.batch]
-    agent, step, info = build_ours(args.preset, base_sets(args), args.threads, device=args.device)
+    agent, step, info, _ = build_ours(args.preset, base_sets(args), args.threads, device=args.device)
 
     def setting_step(h, b):
         agent.cfg.horizon = h
@@ -726,8 +721,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     if args.serve_ours:
-        _, step, info = build_ours(args.preset, args.set or [], args.threads, variants=args.variant or [],
-                                   device=args.device)
+        _, step, info, _ = build_ours(args.preset, args.set or [], args.threads, variants=args.variant or [],
+                                      device=args.device)
         serve(step, info, args.warmup)
         return
     load = load_average()

@@ -41,14 +41,12 @@ def build(preset: str, sets, threads: int, seed: int = 0, device: str = "cpu"):
     import torch
     import torch.nn.functional as F
 
-    from dreamer_sac.presets import resolve
     from dreamer_sac.utils.precision import autocast
     from dreamer_sac.world_model.networks import preprocess_image
-    from iteration import build_ours, random_replay
+    from iteration import build_ours
 
-    agent, _, info = build_ours(preset, sets, threads, seed=seed, device=device)
+    agent, _, info, replay = build_ours(preset, sets, threads, seed=seed, device=device)
     wm = agent.world_model
-    replay = random_replay(resolve("dreamer-sac", preset, list(sets), seed=seed).env, seed)
     batch = replay.sample(agent.batch_size, agent.seq_len, agent.device)
     B, T = batch.shape
     images = batch.image.reshape(B * T, *batch.image.shape[-3:]).to(wm.device)

@@ -260,8 +260,8 @@ class ImageDecoder(nn.Module):
     def __init__(self, feature_dim: int, encoder: ImageEncoder, kernel: int = 4, proj: str = "full", proj_units: int = 256,
                  depth: Optional[int] = None):
         super().__init__()
-        # 8d, 4d, 2d, d, C: the encoder's channels mirrored, or those of its own base depth
-        chans = (list(encoder.channels)[::-1] if depth is None else [depth * m for m in (8, 4, 2, 1)] + [encoder.channels[0]])
+        depth = encoder.channels[1] if depth is None else int(depth)  # None: the encoder's base depth
+        chans = [depth * m for m in (8, 4, 2, 1)] + [encoder.channels[0]]  # 8d, 4d, 2d, d, C
         sizes = list(encoder.sizes)[::-1]  # smallest first, ..., (H, W)
         pad = kernel // 2 - 1
         self.first_shape = (chans[0], sizes[0][0], sizes[0][1])

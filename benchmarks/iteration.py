@@ -491,11 +491,11 @@ def compare(args):
         return compare_precision(args)
     sets = base_sets(args)
     specs = [("ours", our_cmd(args, sets, args.variant or []), worker_env(args.threads))]
-    baseline = bool(args.baseline_root or args.ab or args.ab_env)
-    if baseline:  # the same benchmark on another copy of the package or with an idea applied (before/after)
+    baseline = bool(args.baseline_root or args.ab or args.ab_env or args.ab_set)
+    if baseline:  # the same benchmark on another copy of the package, with an idea applied or another config
         env = worker_env(args.threads, args.baseline_root or ROOT)
         env.update(kv.split("=", 1) for kv in args.ab_env or [])
-        specs.append(("baseline", our_cmd(args, sets, args.ab or []), env))
+        specs.append(("baseline", our_cmd(args, sets + list(args.ab_set or []), args.ab or []), env))
     sh_specs = sheeprl_specs(args, ensure_bench_env(), single_name="sheeprl") if args.sheeprl else []
     specs += sh_specs
     errors = {}
@@ -504,6 +504,7 @@ def compare(args):
     result = {"what": "time of one training iteration (s)", "threads": args.threads, "machine": machine(),
               "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "rounds": args.rounds, "iters": args.iters,
               "warmup": args.warmup, "fresh_processes": bool(args.fresh), "ab_env": args.ab_env or [],
+              "ab_set": args.ab_set or [],
               "load_average_1min": loads, "sides": {}}
     o = result["sides"]["ours"] = our_side(runs["ours"], infos["ours"], "ours    ")
     if baseline:
@@ -716,6 +717,8 @@ def main(argv=None):
     ap.add_argument("--ab", action="append", choices=sorted(VARIANTS),
                     help="also time ours with this idea applied (the 'baseline' side), alternating")
     ap.add_argument("--ab-env", action="append", help="KEY=VALUE in the environment of the 'baseline' side")
+    ap.add_argument("--ab-set", action="append", help="KEY=VALUE config override of the 'baseline' side only "
+                    "(after --set), e.g. world_model.decoder_depth=8: two configs alternating in one run")
     ap.add_argument("--variant", action="append", choices=sorted(VARIANTS), help="apply this idea to ours")
     ap.add_argument("--serve-ours", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -725,6 +728,19 @@ def main(argv=None):
                                       device=args.device)
         serve(step, info, args.warmup)
         return
+    ab_given = [flag for flag, v in (("--ab", args.ab), ("--ab-set", args.ab_set), ("--ab-env", args.ab_env),
+                                     ("--baseline-root", args.baseline_root)) if v]
+    if ab_given and (args.scaling or args.precision == "both"):
+        ap.error(f"{', '.join(ab_given)}: only for the A/B comparison, not with "
+                 + ("--scaling" if args.scaling else "--precision both"))
+    if args.ab_set:  # a bad override fails here, with the config's own message, not inside a worker
+        from dreamer_sac.config import ConfigError
+        from dreamer_sac.presets import resolve
+
+        try:
+            resolve("dreamer-sac", args.preset, list(args.set or []) + list(args.ab_set))
+        except ConfigError as e:
+            ap.error(f"--ab-set {' '.join(args.ab_set)}: {e}")
     load = load_average()
     if load is not None and load > 0.5:
         print(f"[iteration] warning: 1-min load average is {load:.2f}; timings are only honest on an idle machine",

@@ -40,6 +40,35 @@ def test_iteration_benchmark_ab_counts_rows_and_phases(tmp_path):
 
 
 @pytest.mark.slow
+def test_iteration_benchmark_ab_set_gives_the_baseline_side_its_own_config(tmp_path):
+    """--ab-set: two configs of the same code alternate in one run (issue 12: a decoder-size knob
+    priced against the preset); only the baseline side gets the override."""
+    d = run_iteration(tmp_path, "--ab-set", "world_model.decoder_depth=2")
+    ours, base = d["sides"]["ours"], d["sides"]["baseline"]
+    assert d["ab_set"] == ["world_model.decoder_depth=2"]
+    assert "world_model.decoder_depth=2" in base["info"]["sets"]
+    assert not any(s.startswith("world_model.decoder_depth") for s in ours["info"]["sets"])
+    # the debug preset's decoder mirrors cnn_depth 4; at depth 2 it has fewer parameters
+    assert base["info"]["params"]["world_model"] < ours["info"]["params"]["world_model"]
+    assert base["info"]["params"]["sac"] == ours["info"]["params"]["sac"]
+    assert d["ratios"]["ours_over_baseline_median"] == pytest.approx(ours["full"]["median"] / base["full"]["median"])
+
+
+def test_iteration_benchmark_rejects_a_bad_ab_set_before_starting_workers(capsys):
+    sys.path.insert(0, str(BENCH))
+    import iteration
+
+    with pytest.raises(SystemExit) as e:
+        iteration.main(["--preset", "debug", "--ab-set", "world_model.no_such_key=1"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--ab-set world_model.no_such_key=1" in err and "no_such_key" in err.split("--ab-set", 1)[1]
+    with pytest.raises(SystemExit):
+        iteration.main(["--preset", "debug", "--scaling", "--ab-set", "world_model.decoder_depth=2"])
+    assert "--ab-set: only for the A/B comparison, not with --scaling" in capsys.readouterr().err
+
+
+@pytest.mark.slow
 def test_wm_components_times_the_update_and_prices_encoder_and_decoder(tmp_path):
     """Issue 12, cause 4: benchmarks/wm_components.py times the world-model update, the image
     encoder and the image decoder at a preset's sizes (here debug at 16x16) and counts their

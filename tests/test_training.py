@@ -161,6 +161,52 @@ def test_dead_simulator_worker_is_restarted_and_episode_dropped(tmp_path, monkey
 
 
 @pytest.mark.slow
+def test_simulator_that_dies_while_starting_is_started_once_more(tmp_path, monkeypatch, capsys):
+    """MetaDrive rarely segfaults while its engine starts (exit code -11 before the first reset).
+    The trainer counts it in worker_restarts and starts the worker once more: at the beginning of a
+    run, and when it replaces a worker that died. Two failed starts in a row stop the run with the
+    worker's error."""
+    from dreamer_sac.envs.workers import EnvWorker, WorkerError
+    from dreamer_sac.training import loop
+
+    fail = {"train-env": 1}
+
+    class FlakyStart(EnvWorker):
+        def __init__(self, factory, timeout=120.0, start_timeout=300.0, name="env"):
+            if fail.get(name, 0) > 0:
+                fail[name] -= 1
+                raise WorkerError(f"{name} worker (pid 0) died during 'start' (exit code -11)")
+            super().__init__(factory, timeout=timeout, start_timeout=start_timeout, name=name)
+
+    monkeypatch.setattr(loop, "EnvWorker", FlakyStart)
+    out = tmp_path / "first"
+    assert _train(out, "train.total_steps=60", "train.prefill=30") == 0
+    counters = json.loads((out / "train_summary.json").read_text())["counters"]
+    assert counters["worker_restarts"] == 1 and counters["dropped_episodes"] == 0 and counters["step"] == 60
+    assert "train-env worker failed to start" in capsys.readouterr().out
+
+    original = loop.Trainer._learn
+    state = {"done": False}
+
+    def kill_once(self, step, acc):  # the worker dies at step 50, and its replacement's first start fails
+        if step == 50 and not state["done"]:
+            state["done"] = True
+            fail["train-env"] = 1
+            os.kill(self._train_env.pid, signal.SIGKILL)
+        return original(self, step, acc)
+
+    monkeypatch.setattr(loop.Trainer, "_learn", kill_once)
+    out = tmp_path / "replacement"
+    assert _train(out, "train.total_steps=60", "train.prefill=30") == 0
+    counters = json.loads((out / "train_summary.json").read_text())["counters"]
+    assert counters["worker_restarts"] == 2 and counters["dropped_episodes"] == 1 and counters["step"] == 60
+
+    fail["train-env"] = 2
+    assert _train(tmp_path / "twice", "train.total_steps=60", "train.prefill=30") != 0
+    assert "died during 'start' (exit code -11)" in capsys.readouterr().err
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", [a for a in registry.names() if a != "dreamer-sac"])
 def test_every_baseline_trains_end_to_end_on_the_real_task(tmp_path, algo):
     out = tmp_path / algo

@@ -380,21 +380,25 @@ class Trainer:
             raise ConfigError(f"train.prefill_policy='scripted': the environment {env_class.__name__} has no "
                               f"scripted_action(speed_kmh) method; use train.prefill_policy=random or add one")
         if self.tcfg.async_env:
-            return EnvWorker(factory, timeout=self.tcfg.env_timeout, name="train-env")
+            return self._start_worker(factory, "train-env")
         return LocalEnv(factory)
 
+    def _start_worker(self, factory: EnvFactory, name: str) -> EnvWorker:
+        """A simulator worker, started. MetaDrive's engine rarely dies while it starts (seen once
+        in this project's hour-long runs: SIGSEGV, exit code -11, before the first reset), so a
+        failed start is counted in ``worker_restarts`` and tried once more; a second failure in a
+        row is the error."""
+        try:
+            return EnvWorker(factory, timeout=self.tcfg.env_timeout, name=name)
+        except WorkerError as exc:
+            self.counters["worker_restarts"] += 1
+            print(f"[dreamer-sac] {name} worker failed to start ({exc}); starting it again", flush=True)
+            return EnvWorker(factory, timeout=self.tcfg.env_timeout, name=name)
+
     def _eval_env(self, scenarios: str = "test") -> EnvWorker:
-        """The evaluation worker of a scenario set, started once and kept (a simulator that dies
-        while starting, as MetaDrive rarely does, is started once more)."""
+        """The evaluation worker of a scenario set, started once and kept (see _start_worker)."""
         if scenarios not in self._eval_workers:
-            factory, name = self.make_env(scenarios), f"eval-{scenarios}-env"
-            try:
-                worker = EnvWorker(factory, timeout=self.tcfg.env_timeout, name=name)
-            except WorkerError as exc:
-                self.counters["worker_restarts"] += 1
-                print(f"[dreamer-sac] evaluation worker failed to start ({exc}); starting it again", flush=True)
-                worker = EnvWorker(factory, timeout=self.tcfg.env_timeout, name=name)
-            self._eval_workers[scenarios] = worker
+            self._eval_workers[scenarios] = self._start_worker(self.make_env(scenarios), f"eval-{scenarios}-env")
         return self._eval_workers[scenarios]
 
     def _restart_train_env(self, error: Exception):
@@ -405,11 +409,8 @@ class Trainer:
             raise TrainingStopped(f"simulator worker failed {self.counters['worker_restarts']} times; last: {error}")
         print(f"[dreamer-sac] simulator worker failed ({error}); restarting it and dropping the episode", flush=True)
         self._close_open_episode()
-        if hasattr(self._train_env, "restart"):
-            self._train_env.restart()
-        else:
-            self._train_env.close()
-            self._train_env = self._make_train_env()
+        self._train_env.close()  # a fresh one, started as at the beginning (with _start_worker's retry)
+        self._train_env = self._make_train_env()
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, episodes: int, scenarios: str = "test", video_path: Optional[Path] = None) -> Dict[str, float]:

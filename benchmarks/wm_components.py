@@ -19,13 +19,14 @@ Timed, alternating in rounds (A B C A B C ...) so that slow phases of the machin
 
 Medians over all timed repetitions; ``share`` = part / world_model. The parts are timed alone, so
 their sum is not exactly the update's (the update also runs the RSSM, the other heads, the KL and
-the optimiser step).
+the optimiser step). To compare two configs (a knob's saving), run them against each other instead:
+``python benchmarks/iteration.py --preset cpu --image-size 48 --ab-set KEY=VALUE --fresh``. Sequential
+calls of this script on a noisy host overstated ``decoder_depth=8``'s saving about 3x (issue 12).
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -79,6 +80,8 @@ def build(preset: str, sets, threads: int, seed: int = 0, device: str = "cpu"):
 
 
 def measure(parts, rounds: int, iters: int, warmup: int):
+    from iteration import summary
+
     for fn in parts.values():
         for _ in range(warmup):
             fn()
@@ -89,9 +92,10 @@ def measure(parts, rounds: int, iters: int, warmup: int):
                 t0 = time.perf_counter()
                 fn()
                 times[name].append(time.perf_counter() - t0)
-    med = {k: statistics.median(v) for k, v in times.items()}
-    return {k: {"median": med[k], "min": min(times[k]), "max": max(times[k]), "n": len(times[k]),
-                "share": med[k] / med["world_model"]} for k in parts}
+    out = {k: summary(v) for k, v in times.items()}
+    for v in out.values():
+        v["share"] = v["median"] / out["world_model"]["median"]
+    return out
 
 
 def main(argv=None) -> int:

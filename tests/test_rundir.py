@@ -38,7 +38,12 @@ def test_machine_description_names_the_cpu_model_and_amx():
 
     xeon = "processor\t: 0\nmodel name\t: Intel(R) Xeon(R) Platinum 8480+\nflags\t\t: fpu avx512f amx_bf16 amx_tile\n" * 2
     amd = "processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu avx2 vaes\n"
-    assert cpu_model(xeon) == "Intel(R) Xeon(R) Platinum 8480+, AMX"
-    assert cpu_model(amd) == "AMD EPYC, no AMX"
+    assert cpu_model(xeon) == "Intel(R) Xeon(R) Platinum 8480+, AVX-512, AMX"
+    assert cpu_model(amd) == "AMD EPYC, AVX2, no AMX"
+    # two hosts that both call themselves "AMD EPYC" (issue 12: other speed, other rounding)
+    zen4 = ("processor\t: 0\ncpu family\t: 25\nmodel\t\t: 17\nmodel name\t: AMD EPYC\n"
+            "flags\t\t: fpu avx2 avx512f avx512_bf16\n")
+    assert cpu_model(zen4) == "AMD EPYC (family 25, model 17), AVX-512 with bf16, no AMX"
+    assert cpu_model("model name\t: X\n") == "X, no AVX2, no AMX"  # no flags line
     assert cpu_model("") != ""  # no model line: the platform's name
     assert "CPU cores" in machine_description()

@@ -737,8 +737,8 @@ def main(argv=None):
         from dreamer_sac.config import ConfigError
         from dreamer_sac.presets import resolve
 
-        try:
-            resolve("dreamer-sac", args.preset, list(args.set or []) + list(args.ab_set))
+        try:  # the baseline side's own config, as compare() builds it
+            resolve("dreamer-sac", args.preset, base_sets(args) + list(args.ab_set))
         except ConfigError as e:
             ap.error(f"--ab-set {' '.join(args.ab_set)}: {e}")
     load = load_average()

@@ -207,6 +207,48 @@ def test_simulator_that_dies_while_starting_is_started_once_more(tmp_path, monke
 
 
 @pytest.mark.slow
+def test_evaluation_worker_that_dies_mid_evaluation_is_replaced_with_the_start_retry(tmp_path, monkeypatch, capsys):
+    """The evaluation worker dies during the final evaluation; its replacement's first start fails
+    too (as MetaDrive's rarely does). The replacement goes through the same start-with-one-retry as
+    the first worker, the evaluation is repeated once and completes: two restarts counted, the final
+    evaluation on its episodes."""
+    from dreamer_sac.envs.workers import EnvWorker, WorkerError
+    from dreamer_sac.training import loop
+
+    fail = {}
+
+    class FlakyStart(EnvWorker):
+        def __init__(self, factory, timeout=120.0, start_timeout=300.0, name="env"):
+            if fail.get(name, 0) > 0:
+                fail[name] -= 1
+                raise WorkerError(f"{name} worker (pid 0) died during 'start' (exit code -11)")
+            super().__init__(factory, timeout=timeout, start_timeout=start_timeout, name=name)
+
+    original = loop.evaluate_policy
+    calls = {"n": 0}
+
+    def dies_once(agent, worker, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 1:  # the worker dies before the evaluation's first reset; its replacement fails to start once
+            os.kill(worker.pid, signal.SIGKILL)
+            worker._proc.join(timeout=10)
+            fail["eval-test-env"] = 1
+        return original(agent, worker, *args, **kwargs)
+
+    monkeypatch.setattr(loop, "EnvWorker", FlakyStart)
+    monkeypatch.setattr(loop, "evaluate_policy", dies_once)
+    out = tmp_path / "run"
+    assert _train(out, "train.total_steps=40", "train.prefill=30", "train.eval_every=0", "train.final_eval_episodes=2") == 0
+    printed = capsys.readouterr().out
+    assert "evaluation worker failed" in printed and "eval-test-env worker failed to start" in printed
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["counters"]["worker_restarts"] == 2
+    assert calls["n"] == 2 and fail["eval-test-env"] == 0
+    final = [r for r in read_metrics(out / "metrics.jsonl") if "eval/return_mean" in r]
+    assert final and final[-1]["eval/episodes"] == 2
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", [a for a in registry.names() if a != "dreamer-sac"])
 def test_every_baseline_trains_end_to_end_on_the_real_task(tmp_path, algo):
     out = tmp_path / algo

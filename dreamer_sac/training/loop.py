@@ -416,21 +416,21 @@ class Trainer:
     def evaluate(self, episodes: int, scenarios: str = "test", video_path: Optional[Path] = None) -> Dict[str, float]:
         """Deterministic policy on ``episodes`` scenarios of the set, in a worker process (kept for
         the next evaluation of the set). A worker that dies or hangs is restarted and the evaluation
-        repeated once (counted in the logs)."""
-        worker = self._eval_env(scenarios)
-
-        def run():
+        repeated once (counted in the logs). The replacement starts as the first worker did, through
+        ``_start_worker`` (a failed start is tried once more)."""
+        def run(worker):
             return evaluate_policy(self.agent, worker, episodes, SCENARIO_SETS[scenarios][1], video_path=video_path,
                                    reward_parts=self.replay.reward_parts)
 
+        worker = self._eval_env(scenarios)
         try:
-            stats = run()
+            stats = run(worker)
         except WorkerError as exc:
             self.counters["worker_restarts"] += 1
             print(f"[dreamer-sac] evaluation worker failed ({exc}); restarting it and repeating the evaluation",
                   flush=True)
-            worker.restart()
-            stats = run()
+            self._eval_workers.pop(scenarios).close()
+            stats = run(self._eval_env(scenarios))
         return summarize_episodes(stats)
 
     # ------------------------------------------------------------------ model selection (train.val_every)

@@ -363,3 +363,74 @@ def test_device_check_smoke_on_cpu_writes_what_it_promises(tmp_path):
         assert run["precision"] == p and c["step"] > 0
         assert run["env_steps_per_s"] == pytest.approx(c["step"] / c["wall_time"])
         assert run["time_per_phase_s"]  # the trainer's phase timers reached the summary
+
+
+def _fake_run(root: Path, seed: int, ret: float, arrivals: float, crashes: float, *, step: int = 3000,
+              live: bool = True, precision: str = "fp32", image_losses=(1.0, 2.0, 4.0)) -> Path:
+    """A run directory as learning.py leaves it (``live``) or as it is committed: a test evaluation of
+    the checkpoint at ``step`` and metrics whose last three log records before ``step`` carry wm losses."""
+    run = root / f"{precision}_s{seed}"
+    run.mkdir(parents=True)
+    ev = {"step": step, "seed": seed, "summary": {"episodes": 50.0, "return_mean": ret, "return_std": 1.0,
+                                                  "success_rate": arrivals, "end_crash_vehicle": crashes,
+                                                  "end_out_of_road": 0.0, "end_time_out": 0.0,
+                                                  "route_completion_mean": 0.5, "avg_speed_kmh": 20.0}}
+    if live:
+        (run / "evals" / f"ckpt_{step:09d}").mkdir(parents=True)
+        (run / "evals" / f"ckpt_{step:09d}" / "eval_test.json").write_text(json.dumps(ev))
+    else:
+        (run / f"eval_test_ckpt_{step:09d}.json").write_text(json.dumps(ev))
+    (run / "run_info.json").write_text(json.dumps({"precision": precision, "machine": "m"}))
+    records = [{"step": 1000, "train/wall_time": 60.0, "train/wm/image_loss": 99.0},  # outside the window
+               *({"step": s, "train/wall_time": 60.0 * (i + 2), "train/wm/image_loss": v, "train/wm/total_loss": v + 1}
+                 for i, (s, v) in enumerate(zip((2000, 2500, 3000), image_losses))),
+               {"step": 3500, "train/wall_time": 999.0, "train/wm/image_loss": 99.0}]  # after the step
+    text = "\n".join(json.dumps(r) for r in records) + "\n"
+    if live:
+        (run / "metrics.jsonl").write_text(text)
+    else:
+        import gzip
+        with gzip.open(run / "metrics.jsonl.gz", "wt") as f:
+            f.write(text)
+    return run
+
+
+def test_checkpoint_screen_compares_arms_at_one_step_with_hand_computed_means_and_rule(tmp_path):
+    """benchmarks/checkpoint_screen.py (issue 15's parity screen): per-run numbers at the checkpoint,
+    wm losses averaged over (step - window, step], wall minutes at the step, arm means, the difference
+    of the means, and the rule 'upper end of the interval >= 0'; live and committed layouts mix."""
+    sys.path.insert(0, str(BENCH))
+    try:
+        import checkpoint_screen as cs
+    finally:
+        sys.path.remove(str(BENCH))
+    a = [_fake_run(tmp_path / "a", 0, 100.0, 0.2, 0.5), _fake_run(tmp_path / "a", 1, 200.0, 0.4, 0.3, live=False)]
+    b = [_fake_run(tmp_path / "b", 0, 150.0, 0.6, 0.1, precision="bf16", image_losses=(2.0, 2.0, 2.0)),
+         _fake_run(tmp_path / "b", 1, 170.0, 0.2, 0.1, precision="bf16", image_losses=(3.0, 3.0, 3.0))]
+    out = cs.summarise({"fp32": a, "bf16": b}, step=3000, window=1500, rule="bf16")
+    r0 = out["arms"]["fp32"]["runs"][0]
+    assert r0["wm"]["image_loss"] == pytest.approx((1.0 + 2.0 + 4.0) / 3)  # 2000, 2500, 3000; not 1000 or 3500
+    assert r0["wm"]["total_loss"] == pytest.approx((2.0 + 3.0 + 5.0) / 3)
+    assert r0["wall_minutes"] == pytest.approx(240.0 / 60) and r0["wm"]["kl"] is None
+    assert r0["precision"] == "fp32" and out["arms"]["bf16"]["runs"][1]["precision"] == "bf16"
+    assert out["arms"]["fp32"]["means"]["return_mean"][0] == pytest.approx(150.0)
+    assert out["arms"]["bf16"]["means"]["return_mean"][0] == pytest.approx(160.0)
+    d = out["differences"]["bf16"]
+    assert d["return_mean"][0] == pytest.approx(10.0)
+    # two seeds per arm: the bootstrap's extremes are the arms' extreme pairs (150 - 200, 170 - 100)
+    assert -50.0 <= d["return_mean"][1] <= 10.0 <= d["return_mean"][2] <= 70.0
+    assert d["success_rate"][0] == pytest.approx(0.1) and d["end_crash_vehicle"][0] == pytest.approx(-0.3)
+    assert d["wm/image_loss"][0] == pytest.approx(2.5 - 7.0 / 3)
+    assert out["rule"]["holds"] and out["rule"]["difference"] == d["return_mean"]
+    # a clear loss fails the rule
+    c = [_fake_run(tmp_path / "c", s, 10.0 + s, 0.0, 0.9, precision="bf16") for s in (0, 1)]
+    lost = cs.summarise({"fp32": a, "bf16": c}, step=3000, rule="bf16")
+    assert lost["rule"]["difference"][2] < 0 and not lost["rule"]["holds"]
+    text = cs.markdown(out, "T", "cmd")
+    assert "| fp32 | 0 | fp32 | 100.0 ± 1.0 | 20% | 50% |" in text and "— **holds**" in text
+    with pytest.raises(SystemExit, match="no test evaluation of the checkpoint at env step 4,500"):
+        cs.summarise({"fp32": a, "bf16": b}, step=4500)
+    with pytest.raises(SystemExit, match="a seed appears twice"):
+        cs.summarise({"fp32": [a[0], a[0]], "bf16": b}, step=3000)
+    with pytest.raises(SystemExit, match="--rule 'fp32'"):
+        cs.summarise({"fp32": a, "bf16": b}, step=3000, rule="fp32")

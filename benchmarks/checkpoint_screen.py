@@ -73,14 +73,18 @@ def metrics(run: Path) -> List[dict]:
 
 def at_step(records: List[dict], step: int, window: int) -> dict:
     """Training wall minutes when training reached ``step`` (the last ``train/wall_time`` logged at or
-    before it) and each ``train/wm/<key>`` averaged over the records logged in (step - window, step]."""
+    before it), the median seconds of one world-model update over the records up to it
+    (``train/time/world_model``: each record's mean over its log interval) and each ``train/wm/<key>``
+    averaged over the records logged in (step - window, step]."""
     wall = [r["train/wall_time"] for r in records if "train/wall_time" in r and r["step"] <= step]
     inside = [r for r in records if step - window < r["step"] <= step]
     wm = {}
     for k in WM_KEYS:
         vals = [r[f"train/wm/{k}"] for r in inside if f"train/wm/{k}" in r]
         wm[k] = float(np.mean(vals)) if vals else None
-    return {"wall_minutes": wall[-1] / 60.0 if wall else None, "wm": wm, "wm_records": len(inside)}
+    update = [r["train/time/world_model"] for r in records if "train/time/world_model" in r and r["step"] <= step]
+    return {"wall_minutes": wall[-1] / 60.0 if wall else None, "wm": wm, "wm_records": len(inside),
+            "wm_update_s": float(np.median(update)) if update else None}
 
 
 def read_run(run: Path, step: int, window: int) -> dict:
@@ -112,9 +116,10 @@ def summarise(arms: Dict[str, List[Path]], step: int, window: int = 1500, rule: 
             vals = [r["wm"][k] for r in rows]
             if all(v is not None for v in vals):
                 means[f"wm/{k}"] = _mean_ci(vals)
-        walls = [r["wall_minutes"] for r in rows]
-        if all(w is not None for w in walls):
-            means["wall_minutes"] = _mean_ci(walls)
+        for k in ("wall_minutes", "wm_update_s"):
+            vals = [r[k] for r in rows]
+            if all(v is not None for v in vals):
+                means[k] = _mean_ci(vals)
         out["arms"][name] = {"runs": rows, "means": means}
     ref_name, ref = next(iter(out["arms"].items()))
     out["reference"] = ref_name
@@ -148,16 +153,17 @@ def markdown(out: dict, title: str, command: str, note: str = "") -> str:
              f"**{out['step']:,} env steps**; world-model losses: the mean of `train/wm/*` over the log records of the "
              f"last {out['window']:,} env steps before it.", "", "Command:", "", "```bash", command, "```", "",
              "| arm | seed | precision | test return | arrivals | vehicle crashes | out of road | time-outs | "
-             "route compl. | wall min to the step | wm total / image / r_term / cont loss | run |",
-             "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---|---|"]
+             "route compl. | wall min to the step | wm update (s, median) | wm total / image / r_term / cont loss | run |",
+             "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---|"]
     for name, arm in out["arms"].items():
         for r in arm["runs"]:
             wm = r["wm"]
             f = lambda k: "—" if wm.get(k) is None else f"{wm[k]:.3f}"
             wall = "—" if r["wall_minutes"] is None else f"{r['wall_minutes']:.1f}"
+            upd = "—" if r["wm_update_s"] is None else f"{r['wm_update_s']:.3f}"
             lines.append(f"| {name} | {r['seed']} | {r['precision'] or '—'} | {r['return_mean']:.1f} ± {r['return_std']:.1f} | "
                          f"{pct(r['success_rate'])} | {pct(r['end_crash_vehicle'])} | {pct(r['end_out_of_road'])} | "
-                         f"{pct(r['end_time_out'])} | {pct(r['route_completion_mean'])} | {wall} | "
+                         f"{pct(r['end_time_out'])} | {pct(r['route_completion_mean'])} | {wall} | {upd} | "
                          f"{f('total_loss')} / {f('image_loss')} / {f('r_term_loss')} / {f('cont_loss')} | `{r['run']}` |")
     lines += ["", "Means over seeds (95% percentile bootstrap):", "",
               "| arm | n | test return | arrivals | vehicle crashes | wm total loss | wall min |", "|---|---:|---:|---:|---:|---:|---:|"]
@@ -167,13 +173,13 @@ def markdown(out: dict, title: str, command: str, note: str = "") -> str:
         lines.append(f"| {name} | {len(arm['runs'])} | {g('return_mean')} | {g('success_rate', 100, '.0f')} | "
                      f"{g('end_crash_vehicle', 100, '.0f')} | {g('wm/total_loss', 1.0, '.3f')} | {g('wall_minutes')} |")
     lines += ["", f"Differences to `{out['reference']}` (95% bootstrap, seeds resampled per arm):", "",
-              "| arm | test return | arrivals (pp) | vehicle crashes (pp) | wm total loss | wm image loss | wall min |",
-              "|---|---:|---:|---:|---:|---:|---:|"]
+              "| arm | test return | arrivals (pp) | vehicle crashes (pp) | wm total loss | wm image loss | wall min | wm update (s) |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for name, d in out["differences"].items():
         g = lambda k, s=1.0, fmt="+.1f": "—" if k not in d else f"{s * d[k][0]:{fmt}} [{s * d[k][1]:{fmt}}, {s * d[k][2]:{fmt}}]"
         lines.append(f"| {name} − {out['reference']} | {g('return_mean')} | {g('success_rate', 100, '+.0f')} | "
                      f"{g('end_crash_vehicle', 100, '+.0f')} | {g('wm/total_loss', 1.0, '+.3f')} | "
-                     f"{g('wm/image_loss', 1.0, '+.3f')} | {g('wall_minutes')} |")
+                     f"{g('wm/image_loss', 1.0, '+.3f')} | {g('wall_minutes')} | {g('wm_update_s', 1.0, '+.3f')} |")
     if "rule" in out:
         r = out["rule"]
         lines += ["", f"**Rule** ({r['statement']}): {r['difference'][0]:+.1f} [{r['difference'][1]:+.1f}, "

@@ -382,7 +382,8 @@ def _fake_run(root: Path, seed: int, ret: float, arrivals: float, crashes: float
         (run / f"eval_test_ckpt_{step:09d}.json").write_text(json.dumps(ev))
     (run / "run_info.json").write_text(json.dumps({"precision": precision, "machine": "m"}))
     records = [{"step": 1000, "train/wall_time": 60.0, "train/wm/image_loss": 99.0},  # outside the window
-               *({"step": s, "train/wall_time": 60.0 * (i + 2), "train/wm/image_loss": v, "train/wm/total_loss": v + 1}
+               *({"step": s, "train/wall_time": 60.0 * (i + 2), "train/wm/image_loss": v, "train/wm/total_loss": v + 1,
+                  "train/time/world_model": 0.1 * (i + 1)}
                  for i, (s, v) in enumerate(zip((2000, 2500, 3000), image_losses))),
                {"step": 3500, "train/wall_time": 999.0, "train/wm/image_loss": 99.0}]  # after the step
     text = "\n".join(json.dumps(r) for r in records) + "\n"
@@ -412,6 +413,7 @@ def test_checkpoint_screen_compares_arms_at_one_step_with_hand_computed_means_an
     assert r0["wm"]["image_loss"] == pytest.approx((1.0 + 2.0 + 4.0) / 3)  # 2000, 2500, 3000; not 1000 or 3500
     assert r0["wm"]["total_loss"] == pytest.approx((2.0 + 3.0 + 5.0) / 3)
     assert r0["wall_minutes"] == pytest.approx(240.0 / 60) and r0["wm"]["kl"] is None
+    assert r0["wm_update_s"] == pytest.approx(0.2)  # median of 0.1, 0.2, 0.3 (the records up to the step)
     assert r0["precision"] == "fp32" and out["arms"]["bf16"]["runs"][1]["precision"] == "bf16"
     assert out["arms"]["fp32"]["means"]["return_mean"][0] == pytest.approx(150.0)
     assert out["arms"]["bf16"]["means"]["return_mean"][0] == pytest.approx(160.0)

@@ -50,7 +50,7 @@ def _json(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
-def test_eval(run: Path, step: int) -> dict:
+def read_test_eval(run: Path, step: int) -> dict:
     """The run's test evaluation of the checkpoint at ``step`` (live or committed layout)."""
     for p in (run / "evals" / f"ckpt_{step:09d}" / "eval_test.json", run / f"eval_test_ckpt_{step:09d}.json"):
         if p.is_file():
@@ -88,7 +88,7 @@ def at_step(records: List[dict], step: int, window: int) -> dict:
 
 
 def read_run(run: Path, step: int, window: int) -> dict:
-    ev = test_eval(run, step)
+    ev = read_test_eval(run, step)
     info = _json(run / "run_info.json") if (run / "run_info.json").is_file() else {}
     return {"run": str(run), "seed": int(ev["seed"]), "precision": info.get("precision"), "machine": info.get("machine"),
             "episodes": int(ev["summary"]["episodes"]), **{k: ev["summary"].get(k) for k in EVAL_KEYS},

@@ -160,16 +160,10 @@ def test_dead_simulator_worker_is_restarted_and_episode_dropped(tmp_path, monkey
     assert any(r.get("train/worker_restarts") == 1 for r in lines)
 
 
-@pytest.mark.slow
-def test_simulator_that_dies_while_starting_is_started_once_more(tmp_path, monkeypatch, capsys):
-    """MetaDrive rarely segfaults while its engine starts (exit code -11 before the first reset).
-    The trainer counts it in worker_restarts and starts the worker once more: at the beginning of a
-    run, and when it replaces a worker that died. Two failed starts in a row stop the run with the
-    worker's error."""
+def _flaky_start(fail: dict):
+    """An EnvWorker whose start fails as MetaDrive's rarely does (SIGSEGV before the first reset)
+    while ``fail[name]`` > 0, counting it down; a plain EnvWorker otherwise."""
     from dreamer_sac.envs.workers import EnvWorker, WorkerError
-    from dreamer_sac.training import loop
-
-    fail = {"train-env": 1}
 
     class FlakyStart(EnvWorker):
         def __init__(self, factory, timeout=120.0, start_timeout=300.0, name="env"):
@@ -177,6 +171,21 @@ def test_simulator_that_dies_while_starting_is_started_once_more(tmp_path, monke
                 fail[name] -= 1
                 raise WorkerError(f"{name} worker (pid 0) died during 'start' (exit code -11)")
             super().__init__(factory, timeout=timeout, start_timeout=start_timeout, name=name)
+
+    return FlakyStart
+
+
+@pytest.mark.slow
+def test_simulator_that_dies_while_starting_is_started_once_more(tmp_path, monkeypatch, capsys):
+    """MetaDrive rarely segfaults while its engine starts (exit code -11 before the first reset).
+    The trainer counts it in worker_restarts and starts the worker once more: at the beginning of a
+    run, and when it replaces a worker that died. Two failed starts in a row stop the run with the
+    worker's error."""
+    from dreamer_sac.training import loop
+
+    fail = {"train-env": 1}
+
+    FlakyStart = _flaky_start(fail)
 
     monkeypatch.setattr(loop, "EnvWorker", FlakyStart)
     out = tmp_path / "first"
@@ -212,17 +221,11 @@ def test_evaluation_worker_that_dies_mid_evaluation_is_replaced_with_the_start_r
     too (as MetaDrive's rarely does). The replacement goes through the same start-with-one-retry as
     the first worker, the evaluation is repeated once and completes: two restarts counted, the final
     evaluation on its episodes."""
-    from dreamer_sac.envs.workers import EnvWorker, WorkerError
     from dreamer_sac.training import loop
 
     fail = {}
 
-    class FlakyStart(EnvWorker):
-        def __init__(self, factory, timeout=120.0, start_timeout=300.0, name="env"):
-            if fail.get(name, 0) > 0:
-                fail[name] -= 1
-                raise WorkerError(f"{name} worker (pid 0) died during 'start' (exit code -11)")
-            super().__init__(factory, timeout=timeout, start_timeout=start_timeout, name=name)
+    FlakyStart = _flaky_start(fail)
 
     original = loop.evaluate_policy
     calls = {"n": 0}

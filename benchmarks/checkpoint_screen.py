@@ -37,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import screen  # noqa: E402  (diff_ci)
+from learning import _f, _pct as pct  # noqa: E402  (None-safe cell formats)
 from dreamer_sac.experiments.stats import bootstrap_ci  # noqa: E402
 from dreamer_sac.utils.atomic import atomic_write_text  # noqa: E402
 
@@ -148,7 +149,6 @@ def _value(row: dict, key: str):
 
 
 def markdown(out: dict, title: str, command: str, note: str = "") -> str:
-    pct = lambda x: "—" if x is None else f"{100 * x:.0f}%"
     lines = [f"# {title}", "", f"Every run's deterministic test evaluation (50 test scenarios) of its checkpoint at "
              f"**{out['step']:,} env steps**; world-model losses: the mean of `train/wm/*` over the log records of the "
              f"last {out['window']:,} env steps before it.", "", "Command:", "", "```bash", command, "```", "",
@@ -157,10 +157,8 @@ def markdown(out: dict, title: str, command: str, note: str = "") -> str:
              "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---|"]
     for name, arm in out["arms"].items():
         for r in arm["runs"]:
-            wm = r["wm"]
-            f = lambda k: "—" if wm.get(k) is None else f"{wm[k]:.3f}"
-            wall = "—" if r["wall_minutes"] is None else f"{r['wall_minutes']:.1f}"
-            upd = "—" if r["wm_update_s"] is None else f"{r['wm_update_s']:.3f}"
+            f = lambda k: _f(r["wm"].get(k), "{:.3f}")
+            wall, upd = _f(r["wall_minutes"]), _f(r["wm_update_s"], "{:.3f}")
             lines.append(f"| {name} | {r['seed']} | {r['precision'] or '—'} | {r['return_mean']:.1f} ± {r['return_std']:.1f} | "
                          f"{pct(r['success_rate'])} | {pct(r['end_crash_vehicle'])} | {pct(r['end_out_of_road'])} | "
                          f"{pct(r['end_time_out'])} | {pct(r['route_completion_mean'])} | {wall} | {upd} | "

@@ -46,6 +46,23 @@ class WorldModelConfig:
         metadata={"help": "State that is_first resets to: 'learned' (deter = tanh(param), stoch = prior mode) or 'zero'.",
                   "choices": ["learned", "zero"]},
     )
+    # --- uncertainty heads (adaptive imagination horizon, docs/adaptive_horizon.md; not in paper) ----------
+    prior_heads: int = field(
+        default=0,
+        metadata={"range": ">= 0",
+                  "help": "K extra prior heads p_i(z_t | sg(h_t)), each shaped like the prior, trained by "
+                          "kl_dyn_scale * max(free_nats, KL(sg(q) || p_i)) on the real rows; their mean pairwise "
+                          "Jensen-Shannon divergence is the 'disagreement' signal of dreamer_sac.uncertainty "
+                          "(needs K >= 2 and the discrete latent). They read a detached h, so they never shape "
+                          "the representation. 0 = none (the paper; adds no parameters)."})
+    prior_head_units: int = field(
+        default=0,
+        metadata={"range": ">= 0", "help": "Hidden units of each extra prior head; 0 = hidden (the prior's own width)."})
+    kl_head: bool = field(
+        default=False,
+        metadata={"help": "Train a head g(sg(h_t)) that predicts symlog KL(q(z_t | h_t, e_t) || p(z_t | h_t)) on the "
+                          "real rows (symlog MSE, scale 1); its symexp is the 'kl_head' signal of "
+                          "dreamer_sac.uncertainty. False = none (the paper; adds no parameters)."})
     # --- loss scales -----------------------------------------------------------------------------
     kl_dyn_scale: float = field(default=0.5, metadata={"range": ">= 0", "help": "Scale of the dynamics KL, max(free_nats, KL(sg(q) || p))."})
     kl_rep_scale: float = field(default=0.1, metadata={"range": ">= 0", "help": "Scale of the representation KL, max(free_nats, KL(q || sg(p)))."})

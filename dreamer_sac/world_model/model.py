@@ -219,6 +219,16 @@ class WorldModel(nn.Module):
         """Next prior state p(z' | f(h, z, a)) (sampled) for any leading batch shape."""
         return self.rssm.img_step(state, action, sample=sample)
 
+    @_mixed_precision
+    def uncertainty(self, deter: torch.Tensor, kind: str, prior_logits: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Uncertainty signal ``kind`` (entropy | disagreement | kl_head) of the prior step that made a
+        state with deterministic part ``deter`` (..., deter) -> (...) float32 (:meth:`RSSM.uncertainty`)."""
+        return self.rssm.uncertainty(deter, kind, prior_logits)
+
+    def available_signals(self) -> Tuple[str, ...]:
+        """The uncertainty signals this model's heads provide (``entropy`` always)."""
+        return self.rssm.available_signals()
+
     # ------------------------------------------------------------------------------------------
     # heads
     # ------------------------------------------------------------------------------------------
@@ -364,8 +374,16 @@ class WorldModel(nn.Module):
         raw["kl_dyn"] = torch.clamp(kl_dyn, min=cfg.free_nats).mean()
         raw["kl_rep"] = torch.clamp(kl_rep, min=cfg.free_nats).mean()
 
+        # uncertainty heads (off by default): trained on the real rows from a detached h, so they
+        # fit the posterior without shaping the representation
+        if self.rssm.prior_ensemble is not None:  # like the prior's dynamics term, per extra prior
+            raw["prior_heads"] = torch.clamp(self.rssm.ensemble_kl(post), min=cfg.free_nats).mean()
+        if self.rssm.kl_head is not None:  # symlog MSE to the row's KL(q || p)
+            raw["kl_head"] = (self.rssm.kl_prediction(post.deter.detach()) - symlog(kl_rep.detach())).pow(2).mean()
+
         # the ONE place where scales are applied and the total is formed
-        scales = {**{p.name: p.scale for p in self.reward_parts}, **cfg.loss_scales}
+        scales = {**{p.name: p.scale for p in self.reward_parts}, **cfg.loss_scales,
+                  "prior_heads": cfg.kl_dyn_scale, "kl_head": 1.0}
         losses = {k: scales[k] * v for k, v in raw.items()}
         losses["total"] = torch.stack(list(losses.values())).sum()
 

@@ -15,6 +15,11 @@ input layer) do not depend on the recurrence, so :meth:`RSSM.observe` applies th
 rows at once (splitting the concat-Linear's weight by columns, which is exactly the same map);
 the prior is a function of h_t only and is also evaluated after the loop for all rows at once.
 Only the z-part of the input layer, the GRU and the rest of the posterior run per step.
+
+Uncertainty heads (off by default; docs/adaptive_horizon.md), all functions of a detached h_t:
+
+    extra priors  p_i(z_t | h_t) = PriorEnsemble_i(sg(h_t)),  i = 1..K   (world_model.prior_heads = K)
+    KL head       g(h_t) ~ symlog KL(q(z_t | h_t, e_t) || p(z_t | h_t))  (world_model.kl_head)
 """
 
 from __future__ import annotations
@@ -27,10 +32,13 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import WorldModelConfig
-from .distributions import DiscreteLatent, GaussianLatent
+from .distributions import DiscreteLatent, GaussianLatent, symexp
 from .networks import MLP, LayerNorm
 
-__all__ = ["RSSMState", "LayerNormGRUCell", "RSSM"]
+__all__ = ["RSSMState", "LayerNormGRUCell", "PriorEnsemble", "RSSM", "mean_pairwise_jsd", "UNCERTAINTY_SIGNALS"]
+
+# the uncertainty signals :meth:`RSSM.uncertainty` computes from a deterministic state
+UNCERTAINTY_SIGNALS = ("entropy", "disagreement", "kl_head")
 
 # number of trailing (non-batch) dims of each state field
 _TRAILING = {"deter": 1, "stoch": 1, "logits": 2, "mean": 1, "std": 1}
@@ -127,6 +135,45 @@ class LayerNormGRUCell(nn.Module):
         return update * cand + (1.0 - update) * h
 
 
+def mean_pairwise_jsd(probs: torch.Tensor) -> torch.Tensor:
+    """Mean over the K(K-1)/2 pairs i < j of the Jensen-Shannon divergence between K factorised
+    categoricals, each summed over its ``stoch`` variables (nats)::
+
+        JSD(P, Q) = 1/2 KL(P || M) + 1/2 KL(Q || M),   M = (P + Q) / 2
+
+    ``probs``: (..., K, stoch, classes) with K >= 2 -> (...). Zero probabilities are exact (xlogy)."""
+    K = probs.shape[-3]
+    if K < 2:
+        raise ValueError(f"mean_pairwise_jsd needs K >= 2 distributions, got {K}")
+    i, j = torch.triu_indices(K, K, 1, device=probs.device)
+    p, q = probs[..., i, :, :], probs[..., j, :, :]  # (..., pairs, stoch, classes)
+    m = 0.5 * (p + q)
+    half_kl = lambda a: (torch.xlogy(a, a) - torch.xlogy(a, m)).sum((-2, -1))  # noqa: E731
+    return (0.5 * half_kl(p) + 0.5 * half_kl(q)).mean(-1)
+
+
+class PriorEnsemble(nn.Module):
+    """K prior heads over one input, each the prior's shape Linear(no bias)-LayerNorm-SiLU-Linear,
+    evaluated together: the K first layers are one Linear to K*units (the same maps, one matmul),
+    the K output layers one batched product. (..., in_dim) -> (..., K, out_dim), float32."""
+
+    def __init__(self, heads: int, in_dim: int, units: int, out_dim: int):
+        super().__init__()
+        self.heads, self.units, self.out_dim = int(heads), int(units), int(out_dim)
+        self.inp = nn.Linear(in_dim, heads * units, bias=False)  # nn.Linear's init: fan_in = in_dim per head
+        self.norm_weight = nn.Parameter(torch.ones(heads, units))
+        self.norm_bias = nn.Parameter(torch.zeros(heads, units))
+        bound = 1.0 / units ** 0.5  # nn.Linear(units, out_dim)'s default bound, per head
+        self.out_weight = nn.Parameter(torch.empty(heads, units, out_dim).uniform_(-bound, bound))
+        self.out_bias = nn.Parameter(torch.empty(heads, out_dim).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.inp(x).float().reshape(*x.shape[:-1], self.heads, self.units)
+        h = F.silu(F.layer_norm(h, (self.units,)) * self.norm_weight + self.norm_bias)  # float32 statistics
+        y = torch.einsum("...ku,kuo->...ko", h, self.out_weight) + self.out_bias
+        return y if y.dtype == torch.float32 else y.float()
+
+
 class RSSM(nn.Module):
     def __init__(self, cfg: WorldModelConfig, embed_dim: int, action_dim: int):
         super().__init__()
@@ -153,6 +200,15 @@ class RSSM(nn.Module):
         self.learned_init = cfg.initial_state == "learned"
         if self.learned_init:
             self.init_deter = nn.Parameter(torch.zeros(cfg.deter))
+        # uncertainty heads: built under a forked RNG, so enabling them leaves every other
+        # module's initialisation (and the draws after it) as without them
+        self.prior_ensemble: Optional[PriorEnsemble] = None
+        self.kl_head: Optional[MLP] = None
+        with torch.random.fork_rng(devices=[]):
+            if cfg.prior_heads > 0:
+                self.prior_ensemble = PriorEnsemble(cfg.prior_heads, cfg.deter, cfg.prior_head_units or H, stats)
+            if cfg.kl_head:
+                self.kl_head = MLP(cfg.deter, 1, H, 1)
 
     # --- state construction ------------------------------------------------------------------------
     @property
@@ -305,3 +361,54 @@ class RSSM(nn.Module):
         if self.discrete:
             return self.dist.entropy(state.logits)
         return self.dist.entropy(state.mean, state.std)
+
+    # --- uncertainty signals (docs/adaptive_horizon.md) ----------------------------------------------------
+    def ensemble_stats(self, deter: torch.Tensor) -> Dict[str, torch.Tensor]:
+        """The K extra priors at ``deter`` (..., deter): {'logits': (..., K, stoch, classes)} or
+        {'mean', 'std': (..., K, D)}. The caller detaches ``deter`` (the heads never shape h)."""
+        if self.prior_ensemble is None:
+            raise ValueError("world_model.prior_heads=0: the RSSM has no extra prior heads")
+        return self._stats(self.prior_ensemble(deter))
+
+    def ensemble_kl(self, post: RSSMState) -> torch.Tensor:
+        """KL(sg(q_t) || p_i(. | sg(h_t))) per row and head, (..., K): the extra priors' dynamics term."""
+        stats = self.ensemble_stats(post.deter.detach())
+        if self.discrete:
+            return self.dist.kl(post.logits.detach().unsqueeze(-3), stats["logits"])
+        return self.dist.kl(post.mean.detach().unsqueeze(-2), post.std.detach().unsqueeze(-2), stats["mean"], stats["std"])
+
+    def kl_prediction(self, deter: torch.Tensor) -> torch.Tensor:
+        """The KL head's raw output at ``deter`` (..., deter) -> (...): a prediction of symlog KL(q || p)."""
+        if self.kl_head is None:
+            raise ValueError("world_model.kl_head=False: the RSSM has no KL head")
+        return self.kl_head(deter).squeeze(-1)
+
+    def available_signals(self) -> Tuple[str, ...]:
+        """The signals of :data:`UNCERTAINTY_SIGNALS` this RSSM can compute."""
+        out = ["entropy"]
+        if self.prior_ensemble is not None and self.prior_ensemble.heads >= 2 and self.discrete:
+            out.append("disagreement")
+        if self.kl_head is not None:
+            out.append("kl_head")
+        return tuple(out)
+
+    def uncertainty(self, deter: torch.Tensor, kind: str, prior_logits: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Uncertainty of the prior step that produced a state with deterministic part ``deter``
+        (..., deter) -> (...), float32, no gradient into h:
+
+        * ``entropy``: H[p(z | h)] (nats; from ``prior_logits`` when given, which saves the prior pass);
+        * ``disagreement``: mean pairwise JSD among the K extra priors (:func:`mean_pairwise_jsd`);
+        * ``kl_head``: symexp of the KL head, the predicted KL(q || p) (nats).
+        """
+        deter = deter.detach()
+        if kind == "entropy":
+            if prior_logits is not None and self.discrete:
+                return self.dist.entropy(prior_logits.float())
+            return self.entropy(self.prior(deter, sample=False))
+        if kind == "disagreement":
+            if "disagreement" not in self.available_signals():
+                raise ValueError("the 'disagreement' signal needs world_model.prior_heads >= 2 and the discrete latent")
+            return mean_pairwise_jsd(self.dist.probs(self.ensemble_stats(deter)["logits"]))
+        if kind == "kl_head":
+            return symexp(self.kl_prediction(deter).float())
+        raise ValueError(f"uncertainty kind={kind!r}: allowed values are {list(UNCERTAINTY_SIGNALS)}")

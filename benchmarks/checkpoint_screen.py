@@ -9,7 +9,7 @@ earlier measurement that evaluated the same checkpoint can stand in an arm::
     python benchmarks/checkpoint_screen.py --step 10500 \\
         --arm fp32=RUNS/fp32/dreamer-sac_s0,RUNS/fp32/dreamer-sac_s1,OLD_runs/dreamer-sac_s2 \\
         --arm bf16=RUNS/bf16/dreamer-sac_s0,RUNS/bf16/dreamer-sac_s1,RUNS/bf16/dreamer-sac_s2 \\
-        --rule bf16 --out benchmarks/results/learning_cpu/parity_bf16/summary --title "..." --command "..."
+        --rule bf16 --out lab/bf16-parity/parity_bf16/summary --title "..." --command "..."
 
 Per run: the deterministic test evaluation at ``--step`` (return, arrivals, end states), the
 precision and machine it trained with (``run_info.json``), the training wall minutes to that step

@@ -3,18 +3,18 @@ for the same wall-clock budget on this machine, one run at a time (alone), and e
 checkpoints on the 50 test scenarios right after its training (before the next one starts).
 
     # issue 12's final measurement, 3 seeds x 2 algorithms x 60 min; two runs a session, then commit
-    # the small files (benchmarks/results/learning_cpu/README.md); the same command every session
+    # the small files (lab/README.md); the same command every session
     python benchmarks/learning.py --minutes 60 --seeds 0 1 2 --algos dreamer-sac sac --max-runs 2 \\
-        --out benchmarks/results/learning_cpu/final --summary benchmarks/results/learning_cpu/summary.json
+        --out lab/cpu-preset-learning/final_276d1e1 --summary benchmarks/results/learning_cpu/summary.json
 
     # a new Dreamer-SAC against the SAC runs of the measurement above (SAC's code unchanged)
     python benchmarks/learning.py --minutes 60 --seeds 0 1 2 --algos dreamer-sac sac --max-runs 1 \
-        --reference sac=benchmarks/results/learning_cpu/final --out benchmarks/results/learning_cpu/final_<commit>
+        --reference sac=lab/cpu-preset-learning/final_276d1e1 --out benchmarks/results/learning_cpu/final_<commit>
 
     # a screen of one change to Dreamer-SAC against an earlier measurement of the same algorithm:
     # the arm `dreamer-sac@base` is read from DIR's dreamer-sac_s<seed> runs (labelled, never trained)
     python benchmarks/learning.py --minutes 60 --seeds 0 1 2 --algos dreamer-sac dreamer-sac@base --max-runs 2 \
-        --set env.random_start=0.25 --reference dreamer-sac@base=benchmarks/results/learning_cpu/final_sac_91f16e1 \
+        --set env.random_start=0.25 --reference dreamer-sac@base=lab/cpu-preset-learning/final_sac_91f16e1 \
         --out benchmarks/results/learning_cpu/final_rs025_<commit>
 
     python benchmarks/learning.py --minutes 40 --parallel  # the old single-seed runs, both algorithms at once
@@ -171,7 +171,7 @@ def parse_reference(specs: Sequence[str], algos: Sequence[str], out: Path) -> Di
     for spec in specs:
         algo, sep, folder = spec.partition("=")
         if not sep or not folder:
-            raise SystemExit(f"--reference {spec!r}: expected ALGO=DIR, e.g. sac=benchmarks/results/learning_cpu/final")
+            raise SystemExit(f"--reference {spec!r}: expected ALGO=DIR, e.g. sac=lab/cpu-preset-learning/final_276d1e1")
         if algo not in algos:
             raise SystemExit(f"--reference {spec!r}: {algo!r} is not one of --algos {' '.join(algos)}")
         if algo in ref:

@@ -139,7 +139,7 @@ def two_episode_replay():
 
 
 def test_crash_data_counts_vehicle_crash_rows_by_lidar_hit(tmp_path):
-    """benchmarks/crash_data.py replay: a terminal penalty row with a LiDAR hit within 6 m is a
+    """lab/why-it-crashes/crash_data.py replay: a terminal penalty row with a LiDAR hit within 6 m is a
     vehicle crash, one without is a departure; hand-made replay of two episodes."""
     import numpy as np
 
@@ -158,7 +158,7 @@ def test_crash_data_counts_vehicle_crash_rows_by_lidar_hit(tmp_path):
 
 
 def test_crash_probe_labels_and_auc_hand_computed():
-    """benchmarks/crash_probe.py: the vehicle-crash label (terminal penalty with a LiDAR hit within
+    """lab/why-it-crashes/crash_probe.py: the vehicle-crash label (terminal penalty with a LiDAR hit within
     6 m), the crash-within-k label stays inside its episode, and the Mann-Whitney AUC with ties."""
     import numpy as np
 
@@ -177,7 +177,7 @@ def test_crash_probe_labels_and_auc_hand_computed():
 
 
 def test_timeouts_end_stats_finds_a_stop_far_from_the_end():
-    """benchmarks/timeouts.py end_stats: the decision after which the car never went above 2 km/h
+    """lab/why-the-car-stands/timeouts.py end_stats: the decision after which the car never went above 2 km/h
     again, also where it never came near the final lane's end (the 60-minute checkpoint's stops
     12-25 m short); the near-end fields stay None then."""
     sys.path.insert(0, str(BENCH))
@@ -197,7 +197,7 @@ def test_timeouts_end_stats_finds_a_stop_far_from_the_end():
 
 
 def test_critic_refit_updates_sac_and_leaves_the_world_model_alone(tmp_path):
-    """benchmarks/critic_refit.py refit: K SAC updates on rows built as in training, the world
+    """lab/why-the-car-stands/critic_refit.py refit: K SAC updates on rows built as in training, the world
     model frozen (its parameters bit-identical), the critic and actor changed; one log row per
     log_every updates."""
     import torch
@@ -286,7 +286,7 @@ def test_paired_screen_pairs_finals_by_seed_and_reproduces_the_committed_656f55c
 
 
 def test_posthoc_selection_validates_the_trainers_steps_and_picks_with_its_rule(tmp_path, monkeypatch):
-    """benchmarks/posthoc_selection.py replays train.val_every on saved checkpoints: the candidate
+    """lab/model-selection/posthoc_selection.py replays train.val_every on saved checkpoints: the candidate
     steps are the trainer's (multiples of val_every from val_from on, plus the final), the pick is
     Selection's, and the paired summary is the hand-computed mean of best − final."""
     sys.path.insert(0, str(BENCH))

@@ -43,7 +43,7 @@ def cpu_model(cpuinfo: Optional[str] = None) -> str:
     a 2-core AMD EPYC the `cpu` preset's SAC ran 1.6x slower per update than on the 2-core Xeon of
     the earlier measurements; and two hosts that both called themselves "AMD EPYC" (one with
     AVX-512, family 25 model 17, one without) ran the same config and seed at different speeds and
-    with different float rounding, so the runs parted early (benchmarks/results/learning_cpu/README.md).
+    with different float rounding, so the runs parted early (lab/README.md).
     The numbers and the vector unit tell such hosts apart."""
     text = read_cpuinfo() if cpuinfo is None else cpuinfo
     v = cpuinfo_values(text, ("model name", "cpu family", "model", "flags"))

@@ -122,26 +122,15 @@ class Policy:
 def train(config: "Config", run_dir, minutes: Optional[float] = None, progress: bool = False,
           overwrite: bool = False) -> Dict[str, Any]:
     """Train ``config`` in this process, writing the run directory as ``dreamer-sac train --out``
-    does (config.json, metrics.jsonl, checkpoints/, replay/, train_summary.json). Returns the
+    does, through the same function (config.json, run_info.json, metrics.jsonl, checkpoints/, replay/,
+    train_summary.json). Returns the
     summary: ``counters``, ``final_eval`` (test metrics; empty when ``train.final_eval_episodes=0``),
     ``stop_reason``; with ``train.val_every`` also ``best_step``, ``best_val`` and ``best_eval`` (the
     validation-selected policy, saved as ``RUN/best``). Load the result with :func:`load`."""
-    from dreamer_sac.agents import make_agent
-    from dreamer_sac.envs.config import check_metadrive_options
-    from dreamer_sac.training.loop import build_trainer
-    from dreamer_sac.training.run import new_run_dir, setup_torch
+    from dreamer_sac.training.run import start_run
 
-    config.validate()
-    config.env.metadrive = check_metadrive_options(config.env.metadrive)
-    run_dir = new_run_dir(config, run_dir, overwrite,
-                          f"{run_dir} already holds a run: pass overwrite=True to start afresh").path
-    device = setup_torch(config)
-    agent = make_agent(config, device)
-    trainer = build_trainer(config, agent, run_dir, progress=progress, minutes=minutes)
-    try:
-        return trainer.run()
-    finally:
-        trainer.close()
+    return start_run(config, run_dir, overwrite=overwrite, minutes=minutes, progress=progress,
+                     held=f"{run_dir} already holds a run: pass overwrite=True to start afresh")
 
 
 def evaluate(run: Union[LoadedRun, str, Any], scenarios: str = "test", episodes: Optional[int] = None,

@@ -43,11 +43,18 @@ def _add_config_args(p: argparse.ArgumentParser, algo_default: Optional[str] = "
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The parser; every list of choices comes from its registry (algorithms, presets, scenario sets,
+    experiment grids), so a registration shows up here without editing this file."""
+    from dreamer_sac.envs.config import SCENARIO_SETS
+    from dreamer_sac.experiments.grid import EXPERIMENTS
+    from dreamer_sac.presets import PRESETS
+
+    sets = list(SCENARIO_SETS)
     parser = _Parser(prog="dreamer-sac", description="Dreamer-SAC and its baselines on the MetaDrive CC task.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("env-check", help="print the task's configuration, spaces and measured steps/s")
-    p.add_argument("--scenarios", default="train", choices=["train", "test", "long"])
+    p.add_argument("--scenarios", default="train", choices=sets)
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--policy", default="lane", choices=["lane", "random"])
     p.add_argument("--set", action="append", default=[], metavar="env.KEY=VALUE")
@@ -63,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval", help="evaluate a run or checkpoint with the deterministic policy")
     p.add_argument("path", help="run directory or checkpoint directory")
-    p.add_argument("--scenarios", default="test", choices=["train", "test", "val", "long"],
+    p.add_argument("--scenarios", default="test", choices=sets,
                    help="scenario set to start from (its map seeds and road; the flags below change them)")
     p.add_argument("--episodes", type=int, default=None, help="episodes (default: one per scenario of the set)")
     p.add_argument("--seeds", default=None, metavar="A-B", help="map seeds to drive, inclusive, e.g. 5000-5049")
@@ -92,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("imagine", help="GIF of real top-down frames above the world model's open-loop predictions")
     p.add_argument("path", help="run directory or checkpoint directory (dreamer-sac or dreamerv3)")
-    p.add_argument("--scenarios", default="test", choices=["train", "test", "long"])
+    p.add_argument("--scenarios", default="test", choices=sets)
     p.add_argument("--scenario", type=int, default=0, help="index of the scenario in the set (0-based)")
     p.add_argument("--context", type=int, default=5, help="real observations the model filters before imagining")
     p.add_argument("--horizon", type=int, default=30, help="open-loop steps imagined under the real actions")
@@ -101,8 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None)
 
     p = sub.add_parser("experiment", help="run one of the paper's experiment grids")
-    p.add_argument("name", choices=["compare", "horizon", "ablation", "bias"])
-    p.add_argument("--preset", default="cpu", choices=["paper", "cpu", "debug"])
+    p.add_argument("name", choices=list(EXPERIMENTS))
+    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--out", required=True)
     p.add_argument("--backend", default="local", choices=["local", "ray"])

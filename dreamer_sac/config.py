@@ -8,6 +8,7 @@ blocks, never written back. Every error names the field and what is allowed, bef
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import typing
@@ -92,12 +93,34 @@ def _coerce(value: Any, tp, where: str) -> Any:
     return value
 
 
+def config_fields(obj: Any) -> List[dataclasses.Field]:
+    """The fields of a config block: its dataclass fields plus the blocks it adds at run time. A
+    block with ``extra_blocks() -> {name: dataclass}`` (the top-level Config: each registered
+    algorithm's own block) gets those, inserted before its field ``EXTRA_BLOCKS_BEFORE`` (else last)."""
+    found = list(fields(obj))
+    extra = getattr(obj, "extra_blocks", None)
+    if extra is None:
+        return found
+    names = {f.name for f in found}
+    added = []
+    for name, cls in extra().items():
+        if name in names:
+            raise ValueError(f"config block {name!r} of a registered algorithm clashes with a field of "
+                             f"{type(obj).__name__ if not isinstance(obj, type) else obj.__name__}")
+        f = field(default_factory=cls)
+        f.name, f.type = name, cls
+        added.append(f)
+    before = getattr(obj, "EXTRA_BLOCKS_BEFORE", None)
+    at = next((i for i, f in enumerate(found) if f.name == before), len(found))
+    return found[:at] + added + found[at:]
+
+
 def set_path(cfg: Any, dotted: str, value: Any) -> None:
     """Set ``cfg.a.b = value`` with type coercion; unknown keys raise ConfigError listing the known ones."""
     parts = dotted.split(".")
     obj = cfg
     for i, part in enumerate(parts):
-        names = [f.name for f in fields(obj)]
+        names = [f.name for f in config_fields(obj)]
         if part not in names:
             where = ".".join(parts[:i]) or "the top level"
             raise ConfigError(f"unknown config key {dotted!r}: {part!r} is not in {where}; known keys: {names}")
@@ -145,14 +168,21 @@ def parse_set_args(items: Sequence[str]) -> Dict[str, str]:
 
 
 def to_dict(cfg: Any) -> Dict[str, Any]:
-    return dataclasses.asdict(cfg)
+    """The config tree as plain data: ``dataclasses.asdict`` over the fields of :func:`config_fields`."""
+    if getattr(cfg, "extra_blocks", None) is None:
+        return dataclasses.asdict(cfg)
+    out: Dict[str, Any] = {}
+    for f in config_fields(cfg):
+        value = getattr(cfg, f.name)
+        out[f.name] = to_dict(value) if is_dataclass(value) else copy.deepcopy(value)
+    return out
 
 
 def describe_fields(cls, prefix: str = "") -> List[str]:
     """One line per leaf field: ``key (type, default) help [choices]`` for ``--help`` listings."""
     lines: List[str] = []
     obj = cls() if isinstance(cls, type) else cls
-    for f in fields(obj):
+    for f in config_fields(obj):
         value = getattr(obj, f.name)
         if is_dataclass(value):
             lines.extend(describe_fields(value, prefix=f"{prefix}{f.name}."))

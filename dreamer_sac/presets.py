@@ -14,9 +14,8 @@ from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 from dreamer_sac.agents import registry
-from dreamer_sac.agents.baselines_config import DreamerV3Config, ModelFreeSACConfig, PPOConfig
-from dreamer_sac.agents.config import DreamerSACConfig, SACConfig
-from dreamer_sac.config import ConfigError, apply_overrides, describe_fields, parse_set_args, to_dict
+from dreamer_sac.agents.config import SACConfig
+from dreamer_sac.config import ConfigError, apply_overrides, config_fields, describe_fields, parse_set_args, to_dict
 from dreamer_sac.envs.config import EnvConfig
 from dreamer_sac.training.config import TrainConfig
 from dreamer_sac.world_model.config import WorldModelConfig
@@ -26,34 +25,48 @@ ALGOS = registry.AlgoNames()  # the registered algorithms, live (dreamer_sac/age
 
 @dataclass
 class Config:
+    """The shared blocks are fields; each registered algorithm adds its own block (``cfg.dreamer_sac``,
+    ``cfg.dreamerv3``, ``cfg.sac_baseline``, ``cfg.ppo``: its :class:`~dreamer_sac.agents.registry.AlgoSpec`'s
+    ``config``), present in every config so that any saved config loads whatever its algorithm."""
+
     algo: str = field(default="dreamer-sac", metadata={"help": "Algorithm (agents/registry.py).", "choices": ALGOS})
     preset: str = field(default="paper", metadata={"help": "Preset the config was built from (informational)."})
     seed: int = field(default=0, metadata={"help": "Random seed of torch, numpy, replay sampling and env scenario order."})
     device: str = field(default="auto", metadata={"help": "torch device: auto (cuda if available), cpu, cuda, cuda:N."})
     env: EnvConfig = field(default_factory=EnvConfig)
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
-    sac: SACConfig = field(default_factory=SACConfig)
-    dreamer_sac: DreamerSACConfig = field(default_factory=DreamerSACConfig)
-    dreamerv3: DreamerV3Config = field(default_factory=DreamerV3Config)
-    sac_baseline: ModelFreeSACConfig = field(default_factory=ModelFreeSACConfig)
-    ppo: PPOConfig = field(default_factory=PPOConfig)
+    sac: SACConfig = field(default_factory=SACConfig)  # the SAC learner, shared by Dreamer-SAC and model-free SAC
     train: TrainConfig = field(default_factory=TrainConfig)
+
+    EXTRA_BLOCKS_BEFORE = "train"  # where the algorithms' blocks sit in listings and config.json
+
+    @staticmethod
+    def extra_blocks() -> Dict[str, type]:
+        return registry.config_blocks()
+
+    def __getattr__(self, name: str):  # only called when normal lookup fails: an algorithm's block, made on first use
+        blocks = registry.config_blocks()
+        if name in blocks:
+            value = blocks[name]()
+            object.__setattr__(self, name, value)
+            return value
+        raise AttributeError(f"{type(self).__name__!s} has no attribute {name!r}")
 
     def validate(self) -> "Config":
         if self.algo not in ALGOS:
             raise ConfigError(f"algo={self.algo!r}: allowed values are {list(ALGOS)}")
         if not (self.device in ("auto", "cpu", "cuda", "mps") or self.device.startswith("cuda:")):
             raise ConfigError(f"device={self.device!r}: allowed values are auto, cpu, cuda, cuda:N, mps")
-        blocks = [("env", self.env), ("world_model", self.world_model), ("sac", self.sac),
-                  ("dreamer_sac", self.dreamer_sac), ("dreamerv3", self.dreamerv3),
-                  ("sac_baseline", self.sac_baseline), ("ppo", self.ppo), ("train", self.train)]
-        for name, block in blocks:
+        for f in config_fields(self):
+            block = getattr(self, f.name)
+            if not hasattr(block, "validate"):
+                continue
             try:
                 block.validate()
             except ConfigError:
                 raise
             except (ValueError, TypeError) as exc:  # blocks raise ValueError naming their field
-                raise ConfigError(f"{name}: {exc}") from None
+                raise ConfigError(f"{f.name}: {exc}") from None
         from dreamer_sac.training.schedule import check_schedule
 
         check_schedule(self, registry.get(self.algo).live_keys)
@@ -69,7 +82,6 @@ PRESETS: Dict[str, Dict[str, Any]] = {
     "paper": {
         "train": {"total_steps": 40_000, "train_ratio": 1.0, "batch_size": 16, "seq_len": 32},
         "env": {"image_size": 84},
-        "dreamer_sac": {"horizon": 5},
     },
     # Learns on 2 CPU cores in about an hour: smaller image and networks, fewer updates per step
     # (measured choices: docs/presets.md and benchmarks/results/).
@@ -77,26 +89,17 @@ PRESETS: Dict[str, Dict[str, Any]] = {
         "env": {"image_size": 64},
         "world_model": {"cnn_depth": 16, "mlp_units": 128, "deter": 128, "stoch": 16, "classes": 16, "hidden": 128,
                         "decoder_proj": "bottleneck"},
-        # ~1/10 of the paper's updates: start alpha lower so the entropy bonus does not swamp the
-        # ~0.1-1 per-step driving reward while alpha is still adapting (measured: alpha 1.0 only fell
-        # to 0.8 after 800 updates and the policy stayed near-random; docs/presets.md)
+        # fewer updates than the paper: a lower start alpha, so the entropy bonus does not swamp the reward (docs/presets.md)
         "sac": {"units": 128, "init_alpha": 0.1},
-        "dreamerv3": {"units": 128},
-        "ppo": {"units": 128, "rollout_steps": 1024},
-        # 40,000 env steps (the paper's budget) take about an hour here since the update has both
-        # cores (overlap_env below): `train --preset cpu --minutes 60` trains for the hour
+        # One iteration every 4 env steps; the policy is chosen on the val maps (the test maps only report),
+        # so no test evaluation runs inside the training time: `train --preset cpu --minutes 60` is the
+        # protocol of benchmarks/learning.py (docs/presets.md)
         "train": {"total_steps": 40_000, "prefill": 1_000, "train_ratio": 0.25, "batch_size": 16, "seq_len": 16,
-                  "eval_every": 5_000, "eval_episodes": 10, "final_eval_episodes": 50, "checkpoint_every": 2_500,
+                  "eval_every": 0, "eval_episodes": 10, "final_eval_episodes": 50, "checkpoint_every": 2_500,
                   "log_every": 250,
-                  # issue 12 (2026-12-17): a quarter of each world-model batch's segments around a
-                  # terminated transition (arrival +10 reaches the heads: at 30k env steps 254.1 / 65%
-                  # arrivals against 206.5 / 2% and 208.7 / 22%), and model selection on the val maps:
-                  # the policy swings within ~1,500 env steps late in a run, and the validated best of
-                  # 3 seeds gave 291.8 / 82% arrivals on test against the last checkpoint's 246.5 / 32%
-                  # (benchmarks/results/learning_cpu/selection_posthoc.md)
+                  # rare terminal rows reach the heads; the late policy swings, so keep the val-best (docs/presets.md)
                   "terminal_fraction": 0.25, "val_every": 3_000, "val_from": 15_000, "val_episodes": 20,
-                  # the update is ~85% of an env step here: stepping the simulator first and giving the
-                  # update both cores beats overlapping them (1.2-1.4x env steps/s; docs/performance.md)
+                  # the update dominates an env step on 2 cores: step the simulator first, then update on all cores
                   "overlap_env": False},
     },
     # Seconds; for tests and smoke runs. Not meant to learn.
@@ -105,10 +108,6 @@ PRESETS: Dict[str, Dict[str, Any]] = {
         "world_model": {"cnn_depth": 4, "mlp_units": 32, "mlp_layers": 1, "deter": 32, "stoch": 4, "classes": 4,
                         "hidden": 32, "reward_bins": 31, "decoder_proj": "bottleneck"},
         "sac": {"units": 32, "layers": 1},
-        "dreamer_sac": {"horizon": 3},
-        "dreamerv3": {"units": 32, "layers": 1, "horizon": 4, "critic_bins": 31},
-        "sac_baseline": {"batch_size": 16},
-        "ppo": {"units": 32, "layers": 1, "rollout_steps": 64, "minibatch_size": 16, "epochs": 2},
         "train": {"total_steps": 120, "prefill": 40, "train_ratio": 0.25, "batch_size": 4, "seq_len": 8,
                   "eval_every": 0, "eval_episodes": 1, "checkpoint_every": 60, "log_every": 20,
                   "tensorboard": False, "env_timeout": 60.0},
@@ -148,7 +147,7 @@ LEGACY_DEFAULTS: Dict[str, Any] = {
     "world_model.twohot_decode": "symexp_mean",  # issue 12: two-hot decode/encode pair
     "dreamer_sac.mask_terminal_starts": False,  # issue 12: rollouts from terminal observations
     "sac_baseline.target_encoder": False,  # issue 12: no target encoder (its checkpoints lack one)
-    "world_model.norm_precision": "autocast",  # issue 15: LayerNorms in torch's bf16 kernel before 2026-12-17
+    "world_model.norm_precision": "autocast",  # issue 15: LayerNorms in torch's bf16 kernel (runs saved before the float32-inside norms)
 }
 
 

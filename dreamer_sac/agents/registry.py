@@ -1,12 +1,18 @@
 """The algorithm registry: one :class:`AlgoSpec` per algorithm, read by everything that lists or
 builds algorithms (``presets.ALGOS`` and ``Config.algo``, the CLI's ``--algo`` choices, the
-per-algorithm preset blocks, the compare grid, the parametrised tests, :func:`make_agent`).
+algorithm's own config block ``cfg.<block>``, its preset blocks, the compare grid, the
+parametrised tests, :func:`make_agent`).
 
-A new algorithm is one module with an :class:`~dreamer_sac.agents.base.Agent` subclass plus one
-``register(AlgoSpec(...))`` call (docs/architecture.md, "Adding an algorithm")::
+A new algorithm is one module with an :class:`~dreamer_sac.agents.base.Agent` subclass (and, if it
+has settings of its own, a config dataclass) plus one ``register(AlgoSpec(...))`` call
+(docs/architecture.md, "Adding an algorithm")::
 
-    register(AlgoSpec("my-algo", build=lambda cfg, device, shape: MyAgent(cfg.sac, device=device, **shape),
-                      summary="SAC with a twist", presets={"cpu": {"train": {"train_ratio": 0.5}}}))
+    register(AlgoSpec("my-algo", build=lambda cfg, device, shape: MyAgent(cfg.my_algo, device=device, **shape),
+                      summary="SAC with a twist", config=("my_algo", MyAlgoConfig),
+                      presets={"cpu": {"my_algo": {"units": 128}, "train": {"train_ratio": 0.5}}}))
+
+From then on ``--set my_algo.units=64`` works, ``dreamer-sac config`` lists the block, and every
+saved config holds it.
 
 Importing this module imports neither torch nor any agent: ``build`` imports its agent when called.
 """
@@ -14,7 +20,7 @@ Importing this module imports neither torch nor any agent: ``build`` imports its
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable, Dict, Mapping, Tuple
+from typing import Any, Callable, Dict, Mapping, Optional, Tuple
 
 from dreamer_sac.utils.names import LiveNames
 
@@ -29,6 +35,8 @@ class AlgoSpec:
     summary: str = ""
     # per-preset override blocks applied on top of the preset (same mechanism as presets.PRESETS)
     presets: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    # the algorithm's own config block: (name, dataclass with validate()), reachable as cfg.<name>
+    config: Optional[Tuple[str, type]] = None
     world_model: bool = False  # has a world model: `dreamer-sac imagine` and the bias analysis apply
     compare: bool = True  # a method of the compare grid (Fig. 3, Table 2)
     # config keys the agent reads afresh at every update, so train.schedule may change them mid-run
@@ -42,6 +50,12 @@ def register(spec: AlgoSpec, replace: bool = False) -> AlgoSpec:
     """Add ``spec``; a second spec of the same name is an error unless ``replace``."""
     if spec.name in _REGISTRY and not replace:
         raise ValueError(f"algorithm {spec.name!r} is already registered")
+    if spec.config is not None:
+        block, cls = spec.config
+        owner = next((s for s in _REGISTRY.values() if s.name != spec.name and s.config and s.config[0] == block), None)
+        if owner is not None and owner.config[1] is not cls:
+            raise ValueError(f"algorithm {spec.name!r}: config block {block!r} is already {owner.name!r}'s "
+                             f"({owner.config[1].__name__})")
     _REGISTRY[spec.name] = spec
     return spec
 
@@ -59,6 +73,15 @@ def get(name: str) -> AlgoSpec:
 
 def names() -> Tuple[str, ...]:
     return tuple(_REGISTRY)
+
+
+def config_blocks() -> Dict[str, type]:
+    """The registered algorithms' own config blocks, {block name: dataclass}, in registration order."""
+    out: Dict[str, type] = {}
+    for spec in _REGISTRY.values():
+        if spec.config is not None:
+            out.setdefault(spec.config[0], spec.config[1])
+    return out
 
 
 def world_model_algos() -> Tuple[str, ...]:
@@ -106,32 +129,26 @@ def _ppo(cfg, device, shape):
     return PPOAgent(cfg.world_model, cfg.ppo, device=device, **shape)
 
 
-# The cpu preset keeps the paper's 1-step real targets and tau 0.005 for Dreamer-SAC too: 10-step real
-# targets with tau 0.05 fixed a stopping checkpoint in a critic refit but, trained with from the
-# start, gave 98.4 (2% arrivals) at 60 minutes against 284.5 (benchmarks/results/learning_cpu/README.md)
-# Issue 12 (2026-12-20): a quarter of Dreamer-SAC's cpu training resets start at a random point of the
-# route (env.random_start; val and test always start at the beginning). 60 minutes on the 2-core AMD
-# EPYC (fp32), 3 seeds: 285.7 [259.2, 306.0] test return, 82% arrivals, against 243.8 / 61% without
-# (benchmarks/results/learning_cpu/README.md). Dreamer-SAC only: the baselines were not screened with it.
-# Issue 12, cause 4 (2026-12-21): the cpu preset makes 1/4 of the paper's world-model updates per env
-# step, each on half the rows, so its world model learns at 3e-4 (the paper and the other presets: 1e-4).
-# 60 minutes on the same AMD EPYC, 3 seeds, pre-registered rule (final_wmlr3e4_6c8a999/plan.md): 306.4
-# [303.1, 312.7] test return, 94% arrivals, 6% crashes, against 285.7 / 82% / 18% at 1e-4
-# (benchmarks/results/learning_cpu/README.md). Dreamer-SAC only: the DreamerV3 baseline shares the
-# world model but was not screened with it.
-# Issue 12, cause 4 (2026-12-21): Dreamer-SAC's cpu preset sees a 48x48 top-down image (the view stays
-# 60 m wide). The world-model update costs ~0.33 s instead of ~0.50 s, so the hour holds ~27,000 env
-# steps instead of ~21,000. 60 minutes on the same AMD EPYC, 3 seeds, pre-registered rule
-# (final_img48_030b857/plan.md): 303.6 [300.8, 306.1] test return, 93% arrivals, 4% crashes, against
-# 306.4 / 94% / 6% at 64x64: a tie at equal wall time, at 1.5x less compute per env step
-# (benchmarks/results/learning_cpu/README.md). Dreamer-SAC only: the baselines keep 64x64 (not screened).
+# The presets' measured choices and their evidence: docs/presets.md.
+from dreamer_sac.agents.baselines_config import DreamerV3Config, ModelFreeSACConfig, PPOConfig  # noqa: E402
+from dreamer_sac.agents.config import DreamerSACConfig  # noqa: E402
+
 register(AlgoSpec("dreamer-sac", _dreamer_sac, "SAC on world-model latents, real + imagined (the paper's method)",
                   world_model=True, live_keys=("dreamer_sac.real_nstep", "dreamer_sac.horizon", "sac.tau"),
-                  presets={"cpu": {"env": {"random_start": 0.25, "image_size": 48}, "world_model": {"lr": 3e-4}}}))
-register(AlgoSpec("dreamerv3", _dreamerv3, "DreamerV3 actor-critic on the same world model", world_model=True))
-register(AlgoSpec("sac", _sac, "model-free SAC on the same encoder",
-                  # SAC steps ~2.2x faster than Dreamer-SAC on 2 cores: validating every 6,000 env steps from
-                  # 30,000 on spaces its validations about as far apart in wall time (~4 min, from ~20 min)
+                  config=("dreamer_sac", DreamerSACConfig),
+                  presets={"paper": {"dreamer_sac": {"horizon": 5}},
+                           "cpu": {"env": {"random_start": 0.25, "image_size": 48}, "world_model": {"lr": 3e-4}},
+                           "debug": {"dreamer_sac": {"horizon": 3}}}))
+register(AlgoSpec("dreamerv3", _dreamerv3, "DreamerV3 actor-critic on the same world model", world_model=True,
+                  config=("dreamerv3", DreamerV3Config),
+                  presets={"cpu": {"dreamerv3": {"units": 128}},
+                           "debug": {"dreamerv3": {"units": 32, "layers": 1, "horizon": 4, "critic_bins": 31}}}))
+register(AlgoSpec("sac", _sac, "model-free SAC on the same encoder", config=("sac_baseline", ModelFreeSACConfig),
+                  # validations about as far apart in wall time as Dreamer-SAC's (SAC steps ~2.2x faster)
                   presets={"cpu": {"train": {"train_ratio": 0.25, "val_every": 6_000, "val_from": 30_000},
-                                   "sac_baseline": {"batch_size": 128}}}))
-register(AlgoSpec("ppo", _ppo, "PPO on the same encoder"))
+                                   "sac_baseline": {"batch_size": 128}},
+                           "debug": {"sac_baseline": {"batch_size": 16}}}))
+register(AlgoSpec("ppo", _ppo, "PPO on the same encoder", config=("ppo", PPOConfig),
+                  presets={"cpu": {"ppo": {"units": 128, "rollout_steps": 1024}},
+                           "debug": {"ppo": {"units": 32, "layers": 1, "rollout_steps": 64, "minibatch_size": 16,
+                                             "epochs": 2}}}))

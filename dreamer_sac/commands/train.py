@@ -1,24 +1,17 @@
-"""``dreamer-sac train``: resolve the config, prepare the run directory, build the agent, train."""
+"""``dreamer-sac train``: resolve the config (or read the run's own with ``--resume``), then
+:func:`~dreamer_sac.training.run.start_run`, which :func:`dreamer_sac.train` uses too."""
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Tuple
 
-import torch
-
-from dreamer_sac.agents import make_agent
-from dreamer_sac.agents.base import resolve_device
 from dreamer_sac.config import ConfigError
 from dreamer_sac.presets import Config, resolve
 from dreamer_sac.training.checkpoint import latest_checkpoint
-from dreamer_sac.training.loop import TrainingStopped, build_trainer
-from dreamer_sac.training.run import default_run_dir, new_run_dir, read_run_config, setup_torch
-from dreamer_sac.utils.atomic import atomic_write_json
-from dreamer_sac.utils.machine import machine_description
-from dreamer_sac.utils.precision import resolve_precision
+from dreamer_sac.training.loop import TrainingStopped
+from dreamer_sac.training.run import default_run_dir, read_run_config, start_run
 from dreamer_sac.utils.rundir import RunDir
 
 
@@ -35,40 +28,20 @@ def prepare(args) -> Tuple[Config, Path, bool]:
             raise ConfigError(f"--resume {run_dir}: it has no checkpoint yet; start it again without --resume")
         return cfg, run_dir, True
     cfg = resolve(args.algo, args.preset, args.set, seed=args.seed, device=args.device)
-    # an impossible precision for this device (bf16 on a CUDA card without it) fails before anything is written
-    resolve_precision(cfg.train.precision, resolve_device(cfg.device))
-    run_dir = Path(args.out) if args.out else default_run_dir(cfg)
-    new_run_dir(cfg, run_dir, args.overwrite, f"--out {run_dir} already holds a run: use --resume {run_dir} to "
-                                              f"continue it or --overwrite to start afresh")
-    return cfg, run_dir, False
+    return cfg, Path(args.out) if args.out else default_run_dir(cfg), False
 
 
 def main(args) -> int:
     cfg, run_dir, resume = prepare(args)
-    device = setup_torch(cfg)
-    print(f"[dreamer-sac] {'resuming' if resume else 'training'} {cfg.algo} (preset {cfg.preset}, seed {cfg.seed}) "
-          f"on {device}; run directory {run_dir}", flush=True)
-    print(f"[dreamer-sac] machine: {machine_description()}", flush=True)
-    print(f"[dreamer-sac] resolved config saved to {RunDir(run_dir).config}:", flush=True)
-    print(json.dumps(cfg.to_dict(), indent=None)[:4000], flush=True)
-    agent = make_agent(cfg, device)
-    why = "" if agent.has_mixed_precision else f"; {cfg.algo} has no bf16 path and computes in float32"
-    print(f"[dreamer-sac] precision: {agent.precision} (train.precision={cfg.train.precision} on {device}{why}; "
-          f"saved in {RunDir(run_dir).run_info} and {RunDir.SUMMARY})", flush=True)
-    atomic_write_json(RunDir(run_dir).run_info, {"precision": agent.precision, "precision_requested": cfg.train.precision,
-                                                "device": str(device), "torch": torch.__version__,
-                                                "machine": machine_description(), "resumed": resume})
-    counts = agent.parameter_counts()
-    print(f"[dreamer-sac] trainable parameters: {sum(counts.values()):,} ({counts})", flush=True)
-    trainer = build_trainer(cfg, agent, run_dir, progress=not getattr(args, "no_progress", False),
-                            minutes=getattr(args, "minutes", None), resume=resume)
     try:
-        result = trainer.run()
+        result = start_run(cfg, run_dir, resume=resume, overwrite=args.overwrite,
+                           held=f"--out {run_dir} already holds a run: use --resume {run_dir} to continue it or "
+                                f"--overwrite to start afresh",
+                           minutes=getattr(args, "minutes", None), progress=not getattr(args, "no_progress", False),
+                           log=lambda line: print(line, flush=True))
     except TrainingStopped as exc:
         print(f"dreamer-sac: training stopped: {exc}", file=sys.stderr)
         return 3
-    finally:
-        trainer.close()
     final = result["final_eval"]
     if not final:
         print(f"[dreamer-sac] done after {result['counters']['step']} env steps ({result['stop_reason']})", flush=True)

@@ -1,6 +1,6 @@
-"""Starting and restoring runs: the run directory's config, torch setup, and :func:`load_agent`
-(a trained agent from a run or checkpoint directory). The ``train`` command is
-:mod:`dreamer_sac.commands.train`.
+"""Starting and restoring runs: :func:`start_run` (the one way a run starts, for the ``train``
+command and :func:`dreamer_sac.train` alike), the run directory's config, torch setup, and
+:func:`load_agent` (a trained agent from a run or checkpoint directory).
 
 The run directory's files are named by :class:`~dreamer_sac.utils.rundir.RunDir`.
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
+from typing import Any, Callable, Dict, Optional
 
 import torch
 
@@ -18,7 +18,7 @@ from dreamer_sac.agents.base import resolve_device
 from dreamer_sac.config import ConfigError
 from dreamer_sac.presets import Config, config_from_dict
 from dreamer_sac.training.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, resolve_checkpoint
-from dreamer_sac.training.loop import seed_everything
+from dreamer_sac.training.loop import build_trainer, seed_everything
 from dreamer_sac.utils.atomic import atomic_write_json
 from dreamer_sac.utils.rundir import RunDir
 
@@ -85,3 +85,52 @@ def load_agent(path, device: Optional[str] = None):
     agent.load_extra_state(loaded["extra_tensors"])
     agent.eval()
     return cfg, agent, int(loaded["step"]), run_dir
+
+
+def _quiet(_: str) -> None:
+    pass
+
+
+def start_run(cfg: Config, run_dir, *, resume: bool = False, overwrite: bool = False, held: Optional[str] = None,
+              minutes: Optional[float] = None, progress: bool = True,
+              log: Callable[[str], None] = _quiet) -> Dict[str, Any]:
+    """Train ``cfg`` into ``run_dir`` and return the summary the trainer saves (train_summary.json).
+
+    The one way a run starts: validate (config, MetaDrive options, the precision on this device)
+    before anything is written; a fresh run directory holding config.json (or, with ``resume``,
+    the run's own, continued from its newest checkpoint); torch threads, determinism and seeds;
+    the agent; ``run_info.json`` (precision, device, torch, machine); the trainer; run; close.
+    A directory that already holds a run is a ConfigError with the message ``held`` unless
+    ``overwrite``. ``log`` receives the lines a user should see (the CLI prints them)."""
+    from dreamer_sac.envs.config import check_metadrive_options
+    from dreamer_sac.utils.machine import machine_description
+    from dreamer_sac.utils.precision import resolve_precision
+
+    run_dir = Path(run_dir)
+    cfg.validate()
+    if not resume:
+        cfg.env.metadrive = check_metadrive_options(cfg.env.metadrive)
+        # an impossible precision for this device (bf16 on a CUDA card without it) fails before anything is written
+        resolve_precision(cfg.train.precision, resolve_device(cfg.device))
+        new_run_dir(cfg, run_dir, overwrite, held or f"{run_dir} already holds a run: resume it or overwrite it")
+    device = setup_torch(cfg)
+    files = RunDir(run_dir)
+    log(f"[dreamer-sac] {'resuming' if resume else 'training'} {cfg.algo} (preset {cfg.preset}, seed {cfg.seed}) "
+        f"on {device}; run directory {run_dir}")
+    log(f"[dreamer-sac] machine: {machine_description()}")
+    log(f"[dreamer-sac] resolved config saved to {files.config}:")
+    log(json.dumps(cfg.to_dict(), indent=None)[:4000])
+    agent = make_agent(cfg, device)
+    why = "" if agent.has_mixed_precision else f"; {cfg.algo} has no bf16 path and computes in float32"
+    log(f"[dreamer-sac] precision: {agent.precision} (train.precision={cfg.train.precision} on {device}{why}; "
+        f"saved in {files.run_info} and {RunDir.SUMMARY})")
+    atomic_write_json(files.run_info, {"precision": agent.precision, "precision_requested": cfg.train.precision,
+                                       "device": str(device), "torch": torch.__version__,
+                                       "machine": machine_description(), "resumed": resume})
+    counts = agent.parameter_counts()
+    log(f"[dreamer-sac] trainable parameters: {sum(counts.values()):,} ({counts})")
+    trainer = build_trainer(cfg, agent, run_dir, progress=progress, minutes=minutes, resume=resume)
+    try:
+        return trainer.run()
+    finally:
+        trainer.close()

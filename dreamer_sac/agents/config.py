@@ -86,11 +86,56 @@ class DreamerSACConfig:
                           "n-step return along the sampled replay segment, cut at episode ends and at the "
                           "segment's end (not in paper; Rainbow/D4PG practice, issue 12)."})
 
+    # --- adaptive imagination horizon (not in paper; docs/adaptive_horizon.md) ---------------------------
+    horizon_mode: str = field(
+        default="fixed",
+        metadata={"help": "'fixed' = every rollout runs dreamer_sac.horizon steps (the paper); 'adaptive' = each "
+                          "rollout stops at the first state whose uncertainty signal exceeds the threshold, up to "
+                          "dreamer_sac.max_horizon steps, and its n-step targets bootstrap there (horizon unused).",
+                  "choices": ("fixed", "adaptive")})
+    max_horizon: int = field(
+        default=15, metadata={"range": ">= 1", "help": "horizon_mode='adaptive': the longest rollout H_max (fixed: unused)."})
+    uncertainty: str = field(
+        default="entropy",
+        metadata={"help": "horizon_mode='adaptive': the signal u_k of state s_k: 'entropy' = H[p(z_k | h_k)] of the "
+                          "prior (free); 'disagreement' = mean pairwise Jensen-Shannon divergence of the "
+                          "world_model.prior_heads >= 2 extra priors; 'kl_head' = the predicted KL(q || p) of "
+                          "world_model.kl_head.",
+                  "choices": ("entropy", "disagreement", "kl_head")})
+    threshold_quantile: float = field(
+        default=0.9,
+        metadata={"range": "[0, 1]", "help": "horizon_mode='adaptive': the threshold's reference is this quantile of "
+                                              "the signal at the rollout starts (the real rows' posterior states), "
+                                              "u_0, over the batch."})
+    threshold_factor: float = field(
+        default=1.0, metadata={"range": "> 0", "help": "horizon_mode='adaptive': threshold = factor * reference (EMA-smoothed)."})
+    threshold_ema: float = field(
+        default=0.9,
+        metadata={"range": "[0, 1)", "help": "horizon_mode='adaptive': tau <- ema * tau + (1 - ema) * factor * reference "
+                                             "per rollout batch, starting from the first batch's value; 0 = no smoothing."})
+
     CONFIG_BLOCK = "dreamer_sac"  # the name check_fields gives the fields in its messages
+
+    @property
+    def rollout_horizon(self) -> int:
+        """The steps an imagined rollout can run: ``horizon`` (fixed) or ``max_horizon`` (adaptive)."""
+        return self.max_horizon if self.horizon_mode == "adaptive" else self.horizon
+
+    def check_world_model(self, wm) -> "DreamerSACConfig":
+        """The checks against the world model's block (``WorldModelConfig``): the adaptive horizon's
+        signal needs the heads that compute it."""
+        if self.horizon_mode != "adaptive":
+            return self
+        if self.uncertainty == "disagreement" and (wm.prior_heads < 2 or wm.latent != "discrete"):
+            raise ConfigError(f"dreamer_sac.uncertainty='disagreement' needs world_model.prior_heads >= 2 and "
+                              f"world_model.latent='discrete', got prior_heads={wm.prior_heads!r}, latent={wm.latent!r}")
+        if self.uncertainty == "kl_head" and not wm.kl_head:
+            raise ConfigError("dreamer_sac.uncertainty='kl_head' needs world_model.kl_head=True")
+        return self
 
     def validate(self) -> "DreamerSACConfig":
         check_fields(self)
-        if self.horizon == 0 and not self.use_real:
+        if self.rollout_horizon == 0 and not self.use_real:
             raise ConfigError("dreamer_sac.horizon=0 with dreamer_sac.use_real=False: leaves no data for SAC")
         if self.real_nstep > 1 and not self.use_real:
             raise ConfigError(f"dreamer_sac.real_nstep={self.real_nstep} with dreamer_sac.use_real=False: "

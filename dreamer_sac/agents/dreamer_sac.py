@@ -45,23 +45,35 @@ Imagined rollout of length H from start s_0 = sg(posterior(b, t))::
     reward   r_0    r_1    ...   r_{H-1}           r_k = reward_heads(s_k, a_k)
     cont     c_0    c_1    ...   c_{H-1}           c_k = P(continue | s_k, a_k)
     target   y_k = sum_{i<N_k} g^i (prod_{j<i} c_{k+j}) r_{k+i} + g^{N_k} (prod_{j<N_k} c_{k+j}) V(s_H),  N_k = H - k
+
+Adaptive horizon (``horizon_mode='adaptive'``, not in the paper; docs/adaptive_horizon.md): the
+rollout runs up to H_max = ``max_horizon`` steps; each start stops at S = the first k whose signal
+u_k (of state s_k; u_0 at the start's h_0) exceeds the threshold tau, and Eq. 19 bootstraps there::
+
+    k        0      1      ...   S-1       S       ...   L         (L <= H_max: the loop ends once every rollout stopped)
+    signal   u_0    u_1    ...   u_{S-1}   u_S > tau
+    kept     yes    yes    ...   yes       no      ...             critic, actor and alpha rows
+    target   y_k with N_k = S - k, bootstrap V(s_S)                 (targets.stopped_nstep_targets)
+
+    tau <- ema * tau + (1 - ema) * factor * quantile_q(u_0 over the batch's starts)   (per rollout batch)
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict
+from typing import Dict, Mapping, Optional
 
 import torch
 
 from dreamer_sac.agents.config import DreamerSACConfig, SACConfig
 from dreamer_sac.agents.sac import SAC, SACRows  # SACRows: re-exported (it lived here)
 from dreamer_sac.agents.targets import (imagined_nstep_targets, imagined_onestep_targets, one_step_target,
-                                        real_nstep_targets, rollout_weights)
-from dreamer_sac.agents.world_model_agent import WorldModelAgent
+                                        real_nstep_targets, rollout_stops, rollout_weights, stopped_nstep_targets)
+from dreamer_sac.agents.world_model_agent import ImaginationPolicy, Rollout, WorldModelAgent
 from dreamer_sac.data import SequenceBatch, start_mask
 from dreamer_sac.utils import timing
 from dreamer_sac.world_model.config import WorldModelConfig
+from dreamer_sac.world_model.rssm import RSSMState
 
 
 @dataclass(frozen=True)
@@ -75,6 +87,39 @@ class RealTransitions:
     reward: torch.Tensor
     cont: torch.Tensor
     next_state: torch.Tensor
+
+
+@dataclass
+class AdaptiveRollout(Rollout):
+    """A :class:`Rollout` of the adaptive horizon with L <= H_max steps: ``signal`` (L+1, N) the
+    uncertainty u_k of each state, ``stops`` (N,) long in [0, L] (``targets.rollout_stops``),
+    ``threshold`` the tau applied (0-dim), ``reference`` this batch's factor-free quantile of u_0."""
+
+    signal: torch.Tensor = None
+    stops: torch.Tensor = None
+    threshold: torch.Tensor = None
+    reference: torch.Tensor = None
+
+
+class HorizonThreshold:
+    """The adaptive horizon's threshold, smoothed over rollout batches (MACURA-style)::
+
+        tau_1 = factor * q_1,   tau_i = ema * tau_{i-1} + (1 - ema) * factor * q_i,   q_i = quantile(u_0 of batch i)
+
+    State is one 0-dim tensor (checkpointed by the agent's ``extra_state``)."""
+
+    def __init__(self, quantile: float, factor: float, ema: float):
+        self.quantile, self.factor, self.ema = float(quantile), float(factor), float(ema)
+        self.value: Optional[torch.Tensor] = None
+
+    @torch.no_grad()
+    def update(self, start_signal: torch.Tensor):
+        """Fold this batch's u_0 (any shape) in; returns (tau, reference quantile), 0-dim tensors."""
+        flat = start_signal.detach().reshape(-1).float()
+        ref = torch.quantile(flat, self.quantile)
+        new = self.factor * ref
+        self.value = new if self.value is None else self.ema * self.value.to(new.device) + (1.0 - self.ema) * new
+        return self.value, ref
 
 
 def transition_links(batch: SequenceBatch, device) -> torch.Tensor:
@@ -129,7 +174,37 @@ def build_sac_rows(agent: "DreamerSACAgent", posterior, batch: SequenceBatch) ->
         parts_action.append(real.action)
         parts_target.append(y)
         n_real = real.state.shape[0]
-    if cfg.horizon > 0:
+    agent.last_horizon_stats = None
+    if cfg.horizon_mode == "adaptive":
+        with timing.phase("imagination"):
+            start = posterior.detach().flatten() if hasattr(posterior, "flatten") else posterior
+            if cfg.mask_terminal_starts:
+                keep = start_mask(batch).reshape(-1).to(feat.device) > 0.5
+                n_masked = int(keep.numel() - keep.sum())
+                if n_masked:
+                    start = start[keep]
+            roll = agent.imagine_adaptive(agent.imagination_policy, start, cfg.max_horizon)
+            ifeat, iaction, ireward, icont, stops = roll.feat, roll.action, roll.reward, roll.cont, roll.stops
+            L, N = ireward.shape
+            if cfg.td_target == "nstep":
+                # Eq. 19 to each rollout's stop: the soft value at s_S only (N states)
+                boot_feat = ifeat.gather(0, stops.view(1, N, 1).expand(1, N, F)).squeeze(0)
+                y, kept = stopped_nstep_targets(ireward, icont, sac.soft_value(boot_feat), stops, gamma)
+            else:
+                y = imagined_onestep_targets(ireward, icont, sac.soft_value(ifeat), gamma)  # ablation A7
+                kept = torch.arange(L, device=stops.device).view(L, 1) < stops.view(1, N)
+            sel = kept.reshape(L * N)
+        parts_feat.append(ifeat[:-1].reshape(L * N, F)[sel])
+        parts_action.append(iaction.reshape(L * N, -1)[sel])
+        parts_target.append(y.reshape(L * N)[sel])
+        n_imag = parts_target[-1].shape[0]
+        if n_imag:
+            imag_reward, imag_cont = ireward[kept], icont[kept]  # the kept transitions, for metrics
+        if cfg.imagined_weighting == "reach":
+            imag_weight = rollout_weights(icont).reshape(L * N)[sel]
+            weight = torch.cat([torch.ones(n_real, device=feat.device, dtype=imag_weight.dtype), imag_weight])
+        agent.last_horizon_stats = horizon_stats(roll, cfg.max_horizon)
+    elif cfg.horizon > 0:
         with timing.phase("imagination"):
             start = posterior.detach().flatten() if hasattr(posterior, "flatten") else posterior
             if cfg.mask_terminal_starts:
@@ -169,6 +244,27 @@ def build_sac_rows(agent: "DreamerSACAgent", posterior, batch: SequenceBatch) ->
     )
 
 
+def horizon_stats(roll: AdaptiveRollout, max_horizon: int) -> Dict[str, torch.Tensor]:
+    """The adaptive horizon's metrics (0-dim tensors; ``imagine/<name>`` in the update's metrics):
+    the effective horizon S over the rollouts (mean, p10/p50/p90, the shares with S = 0,
+    S <= H_max/2, S = H_max and S < H_max = ``cut_early_share``), the threshold and its reference,
+    the signal at the starts and at the imagined states, and the steps computed (L)."""
+    S = roll.stops.float()
+    if S.numel() == 0:
+        S = torch.zeros(1, device=roll.stops.device)
+    q = torch.quantile(S, torch.tensor([0.1, 0.5, 0.9], device=S.device))
+    imagined = roll.signal[1:]
+    return {
+        "effective_horizon_mean": S.mean(), "effective_horizon_p10": q[0], "effective_horizon_p50": q[1],
+        "effective_horizon_p90": q[2], "horizon_zero_share": (S == 0).float().mean(),
+        "horizon_half_share": (S <= max_horizon / 2).float().mean(), "horizon_full_share": (S == max_horizon).float().mean(),
+        "cut_early_share": (S < max_horizon).float().mean(), "threshold": roll.threshold.float(),
+        "threshold_reference": roll.reference.float(), "signal_start_mean": roll.signal[0].float().mean(),
+        "signal_mean": imagined.float().mean() if imagined.numel() else torch.zeros((), device=S.device),
+        "steps_computed": torch.tensor(float(roll.action.shape[0]), device=S.device),
+    }
+
+
 class DreamerSACAgent(WorldModelAgent):
     algo = "dreamer-sac"
 
@@ -176,10 +272,13 @@ class DreamerSACAgent(WorldModelAgent):
                  image_shape, vector_dim: int, action_dim: int, batch_size: int, seq_len: int, device,
                  reward_parts=None, terminal_fraction: float = 0.0, burn_in: int = 0):
         cfg.validate()
+        cfg.check_world_model(wm_cfg)
         super().__init__(wm_cfg, image_shape, vector_dim, action_dim, batch_size, seq_len, device, reward_parts,
                          terminal_fraction, burn_in)
         self.cfg = cfg
         self.sac = SAC(sac_cfg, self.world_model.feature_dim, action_dim)
+        self.horizon_threshold = HorizonThreshold(cfg.threshold_quantile, cfg.threshold_factor, cfg.threshold_ema)
+        self.last_horizon_stats: Optional[Dict[str, torch.Tensor]] = None
         self.to(self.device)
         # optimisers were created before .to(); Adam state is lazily created so this is safe
 
@@ -193,6 +292,56 @@ class DreamerSACAgent(WorldModelAgent):
         """A sample of the current actor (its log-density is not needed here), for :meth:`imagine`."""
         action = self.sac.act(feat)
         return action, action
+
+    @torch.no_grad()
+    def imagine_adaptive(self, policy: ImaginationPolicy, start: RSSMState, max_horizon: int) -> AdaptiveRollout:
+        """:meth:`imagine` with the adaptive horizon's signal and stops, without gradient.
+
+        Per step (the same draws as :meth:`imagine`: policy sample, then prior sample)::
+
+            k        0          1          ...   L
+            state    s_0        s_1        ...   s_L        s_0 = start (posterior), s_{k+1} = prior step
+            signal   u_0        u_1        ...   u_L        u_k = uncertainty(h_k); u_0 sets tau's reference
+            alive    u_0 <= tau and ... and u_k <= tau      the loop ends at L = H_max or when none is alive
+
+        so ``L`` is the largest stop; the heads then score the L*N transitions at once."""
+        wm, kind = self.world_model, self.cfg.uncertainty
+        state = start
+        feats = [wm.feature(state)]
+        signals = [wm.uncertainty(state.deter, kind)]  # the prior at the real row's h_0
+        tau, ref = self.horizon_threshold.update(signals[0])
+        alive = signals[0] <= tau
+        actions = []
+        for _ in range(max_horizon):
+            if not bool(alive.any()):  # every rollout has stopped: no later step is used
+                break
+            action, _raw = policy(feats[-1])
+            state = wm.imagine_step(state, action)
+            actions.append(action)
+            feats.append(wm.feature(state))
+            signals.append(wm.uncertainty(state.deter, kind, state.logits))  # entropy: the step's own logits
+            alive = alive & (signals[-1] <= tau)
+        feat, signal = torch.stack(feats), torch.stack(signals)
+        N = feat.shape[1]
+        if actions:
+            action = torch.stack(actions)
+            heads = wm.heads(feat[:-1], action, feat[1:])
+            reward, cont = heads["reward"], heads["cont"]
+        else:  # every start stopped at step 0
+            action = feat.new_zeros(0, N, self.action_dim)
+            reward = cont = feat.new_zeros(0, N)
+        stops = rollout_stops(signal, tau)
+        return AdaptiveRollout(feat, action, action, reward, cont, signal=signal, stops=stops, threshold=tau,
+                               reference=ref)
+
+    def extra_state(self) -> Dict[str, torch.Tensor]:
+        """The adaptive horizon's smoothed threshold, once it has one (nothing in fixed mode)."""
+        tau = self.horizon_threshold.value
+        return {} if tau is None else {"horizon_threshold": tau.detach().clone()}
+
+    def load_extra_state(self, tensors: Mapping[str, torch.Tensor]) -> None:
+        if "horizon_threshold" in tensors:
+            self.horizon_threshold.value = torch.as_tensor(tensors["horizon_threshold"]).float().reshape(()).to(self.device)
 
     # ------------------------------------------------------------------ learning
     def update(self, replay) -> Dict[str, float]:
@@ -211,6 +360,10 @@ class DreamerSACAgent(WorldModelAgent):
         if rows.imagined_reward is not None:
             stats = torch.stack([rows.imagined_reward.mean(), rows.imagined_cont.mean()]).tolist()
             metrics["imagine/reward_mean"], metrics["imagine/cont_mean"] = stats
+        if self.last_horizon_stats is not None:  # adaptive horizon
+            keys = list(self.last_horizon_stats)
+            values = torch.stack([self.last_horizon_stats[k].reshape(()) for k in keys]).tolist()
+            metrics.update({f"imagine/{k}": v for k, v in zip(keys, values)})
         return metrics
 
     def optimizers(self):

@@ -31,6 +31,8 @@ __all__ = [
     "real_nstep_targets",
     "imagined_nstep_targets",
     "imagined_onestep_targets",
+    "rollout_stops",
+    "stopped_nstep_targets",
     "rollout_weights",
     "lambda_returns",
     "gae",
@@ -185,6 +187,63 @@ def imagined_nstep_targets(rewards: Tensor, conts: Tensor, soft_values: Tensor, 
     """
     _check_rollout(rewards, conts, soft_values, "soft_values")
     return linear_recurrence(rewards, gamma * conts, soft_values[-1])
+
+
+def rollout_stops(signal: Tensor, threshold: Tensor | float) -> Tensor:
+    """Where each rollout of the adaptive horizon stops: the first step whose signal exceeds the threshold.
+
+    ``signal``: (L + 1, *batch), ``u_k`` = uncertainty of state ``s_k`` (k = 0 the start). Returns
+    ``S`` (*batch), long, in [0, L]: ``S = min{k : u_k > threshold}``, or ``L`` when no step of
+    0..L-1 crosses (a crossing at ``s_L`` changes nothing: the rollout ends there anyway). A NaN
+    signal counts as a crossing. Transitions ``k < S`` are kept and the target bootstraps at
+    ``s_S`` (:func:`stopped_nstep_targets`)."""
+    L = signal.shape[0] - 1
+    assert L >= 0, f"signal must be (L+1, *batch), got {tuple(signal.shape)}"
+    below = ~(signal[:L] > threshold) & ~torch.isnan(signal[:L])  # (L, *batch)
+    return torch.cumprod(below.long(), dim=0).sum(dim=0)  # leading run of steps below the threshold
+
+
+def stopped_nstep_targets(rewards: Tensor, conts: Tensor, bootstrap: Tensor, stops: Tensor,
+                          gamma: float) -> Tuple[Tensor, Tensor]:
+    """Paper Eq. 19 on a rollout cut at a per-rollout stop ``S`` (the adaptive horizon): the
+    n-step target of transition ``k < S`` runs to the stop, ``N_k = S - k``, and bootstraps there::
+
+        y_k = sum_{i=0}^{N_k-1} gamma^i (prod_{j<i} c_{k+j}) r_{k+i}
+              + gamma^{N_k} (prod_{j<N_k} c_{k+j}) V(s_S),                  N_k = S - k,  k < S
+
+    Timing of one rollout with L computed steps and stop S (here L = 5, S = 3)::
+
+        k          0      1      2      3      4      5
+        state      s_0    s_1    s_2    s_3    s_4    s_5       u_3 > threshold: S = 3
+        reward     r_0    r_1    r_2    r_3    r_4              r_3, r_4 unused
+        kept       yes    yes    yes    no     no               mask[k] = k < S
+        N_k        3      2      1      -      -
+        bootstrap                       V(s_3)
+
+    ``S = L`` is exactly :func:`imagined_nstep_targets` (same inputs to the same recurrence, so the
+    same bits); ``S = 0`` keeps no transition of that rollout. Evaluated as the recurrence
+    ``y_k = x_k + beta_k y_{k+1}`` with ``(x_k, beta_k) = (r_k, gamma c_k)`` for ``k < S`` and
+    ``(V(s_S), 0)`` for ``k >= S``, so ``y_S = V(s_S)`` whatever follows.
+
+    Args:
+        rewards, conts: (L, *batch). bootstrap: (*batch), ``V(s_S)`` of each rollout (the caller
+            evaluates the soft value at the stop state only). stops: (*batch) integers in [0, L].
+    Returns:
+        ``(targets, mask)``, both (L, *batch): the targets (0 where masked) and ``k < S`` (bool).
+        Differentiable w.r.t. rewards, conts and bootstrap; a masked row depends on nothing, and no
+        kept row depends on ``r_k, c_k`` with ``k >= S``.
+    """
+    assert rewards.shape == conts.shape and rewards.dim() >= 1, (
+        f"rewards {tuple(rewards.shape)} and conts {tuple(conts.shape)} must be one (L, *batch) shape")
+    L, rest = rewards.shape[0], rewards.shape[1:]
+    assert bootstrap.shape == rest and stops.shape == rest, (
+        f"bootstrap {tuple(bootstrap.shape)} and stops {tuple(stops.shape)} must be the batch shape {tuple(rest)}")
+    k = torch.arange(L, device=rewards.device).view(L, *([1] * len(rest)))
+    mask = k < stops.to(rewards.device).unsqueeze(0)
+    x = torch.where(mask, rewards, bootstrap.unsqueeze(0).to(rewards.dtype).expand_as(rewards))
+    beta = torch.where(mask, gamma * conts, torch.zeros_like(conts))
+    y = linear_recurrence(x, beta, bootstrap.to(rewards.dtype))
+    return torch.where(mask, y, torch.zeros_like(y)), mask
 
 
 def imagined_onestep_targets(rewards: Tensor, conts: Tensor, soft_values: Tensor, gamma: float) -> Tensor:

@@ -1,10 +1,13 @@
-"""The algorithm registry: a toy algorithm registered from outside the package (here) is listed by
-``ALGOS``, accepted by ``Config`` and the CLI, gets its per-preset block, and trains, checkpoints
-and evaluates through the ``dreamer-sac train`` / ``eval`` code path on the simulator-free task."""
+"""The algorithm registry: a toy algorithm registered from outside the package (here: its agent,
+its config dataclass and one ``register`` call, nothing else) is listed by ``ALGOS``, accepted by
+``Config`` and the CLI, gets its own config block (``--set toy_bc.lr=...``, ``dreamer-sac config``,
+config.json) and its per-preset blocks, and trains, checkpoints and evaluates through the
+``dreamer-sac train`` / ``eval`` code path on the simulator-free task."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass, field
 from typing import Dict
 
 import numpy as np
@@ -54,14 +57,29 @@ class ToyBehaviourCloning(Agent):
         return {"policy": self.opt}
 
 
+@dataclass
+class ToyConfig:
+    lr: float = field(default=1e-3, metadata={"range": "> 0", "help": "Adam step size of the toy policy."})
+    batch_size: int = field(default=32, metadata={"range": ">= 1", "help": "Transitions per update."})
+
+    CONFIG_BLOCK = "toy_bc"
+
+    def validate(self):
+        from dreamer_sac.config import check_fields
+
+        check_fields(self)
+
+
 def _build(cfg, device, shape):
-    return ToyBehaviourCloning(shape["vector_dim"], shape["action_dim"], cfg.sac.actor_lr, cfg.train.batch_size, device)
+    return ToyBehaviourCloning(shape["vector_dim"], shape["action_dim"], cfg.toy_bc.lr, cfg.toy_bc.batch_size, device)
 
 
 @pytest.fixture
 def toy():
     spec = registry.register(registry.AlgoSpec(TOY, _build, "behaviour cloning (test only)", compare=False,
-                                               presets={"debug": {"train": {"batch_size": 8}}}))
+                                               config=("toy_bc", ToyConfig),
+                                               presets={"debug": {"toy_bc": {"batch_size": 8},
+                                                                  "train": {"log_every": 10}}}))
     yield spec
     registry.unregister(TOY)
 
@@ -78,8 +96,35 @@ def test_a_registered_algorithm_is_listed_everywhere(toy):
     assert TOY in ALGOS and list(ALGOS)[-1] == TOY
     assert TOY not in registry.compare_algos()
     cfg = resolve(TOY, "debug")
-    assert cfg.algo == TOY and cfg.train.batch_size == 8  # its own preset block applied
+    assert cfg.algo == TOY and cfg.toy_bc.batch_size == 8 and cfg.train.log_every == 10  # its preset blocks
+    assert cfg.to_dict()["toy_bc"] == {"lr": 1e-3, "batch_size": 8}
+    assert list(cfg.to_dict())[-2:] == ["toy_bc", "train"]  # the algorithms' blocks sit before train
+    assert resolve(TOY, "debug", ["toy_bc.lr=0.01"]).toy_bc.lr == 0.01
+    with pytest.raises(ConfigError, match=r"toy_bc.lr=-1.0: must be > 0"):
+        resolve(TOY, "debug", ["toy_bc.lr=-1"])
+    with pytest.raises(ConfigError, match="'nope' is not in toy_bc"):
+        resolve(TOY, "debug", ["toy_bc.nope=1"])
     assert build_parser().parse_args(["train", "--algo", TOY]).algo == TOY
+
+
+def test_a_config_block_belongs_to_one_algorithm(toy):
+    @dataclass
+    class Other:
+        x: int = 0
+
+    with pytest.raises(ValueError, match="config block 'toy_bc' is already 'toy-bc'"):
+        registry.register(registry.AlgoSpec("toy-2", _build, config=("toy_bc", Other)))
+    assert "toy-2" not in ALGOS
+
+
+def test_the_papers_algorithms_own_their_blocks_and_preset_blocks():
+    blocks = registry.config_blocks()
+    assert list(blocks) == ["dreamer_sac", "dreamerv3", "sac_baseline", "ppo"]
+    assert registry.get("ppo").config == ("ppo", blocks["ppo"])
+    # an algorithm's preset block applies to its own runs only
+    assert resolve("ppo", "debug").ppo.rollout_steps == 64
+    assert resolve("dreamer-sac", "debug").ppo.rollout_steps == blocks["ppo"]().rollout_steps
+    assert resolve("dreamer-sac", "debug").dreamer_sac.horizon == 3
 
 
 def test_an_unregistered_algorithm_is_a_config_error():
@@ -99,6 +144,8 @@ def test_a_toy_algorithm_trains_checkpoints_and_evaluates_through_the_cli(toy, t
     assert cli_main(argv) == 0
     summary = json.loads((out / "train_summary.json").read_text())
     assert summary["algo"] == TOY and summary["counters"]["step"] == 60
+    assert json.loads((out / "config.json").read_text())["toy_bc"]["batch_size"] == 8
+    assert json.loads((out / "run_info.json").read_text())["precision"] == "fp32"
     assert summary["counters"]["updates"] == 20  # (60 - 20) * 0.5
     losses = [r["train/toy/loss"] for r in read_metrics(out / "metrics.jsonl") if "train/toy/loss" in r]
     assert losses and all(np.isfinite(losses))

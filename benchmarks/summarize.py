@@ -21,9 +21,6 @@ COMPARISONS = [
     ("iteration_64.json", "64x64x5 (our top-down image), 2 threads"),
     ("iteration_64_rgb_sheeprl_keep_memory.json", "64x64x3, SheepRL given our malloc setting, 2 threads"),
     ("iteration_64_rgb_1thread.json", "64x64x3, 1 thread"),
-    ("repeats/iteration_64_rgb_run1.json", "64x64x3, earlier run (fused Adam then the default)"),
-    ("repeats/iteration_64_rgb_sheeprl_keep_memory_run1.json", "64x64x3, SheepRL with our malloc setting, earlier run (fused Adam)"),
-    ("repeats/iteration_64_run1.json", "64x64x5, earlier run (fused Adam)"),
     ("iteration_84.json", "ours at 84x84x5 (the paper; SheepRL rejects 84, so it stays at 64x64x3: sizes differ), 2 threads"),
 ]
 

@@ -86,3 +86,23 @@ def test_random_starts_reach_training_episodes_only(tmp_path):
     evaluation = [r for r in records if "eval/return_mean" in r]
     assert evaluation and not any("start_m" in k for r in evaluation for k in r)
     assert json.loads((out / "config.json").read_text())["env"]["random_start"] == 1.0
+
+
+def test_the_api_and_the_cli_start_a_run_the_same_way(tmp_path):
+    """``dreamer_sac.train`` and ``dreamer-sac train`` share one start (training.run.start_run): the
+    same config trains to the same metrics, and both write config.json and run_info.json."""
+    import dreamer_sac
+
+    algo = "dreamer-sac"
+    assert _train(tmp_path / "cli", algo) == 0
+    cfg = dreamer_sac.make_config(algo, "debug", SETS + ALGO_SETS.get(algo, []))
+    summary = dreamer_sac.train(cfg, tmp_path / "api")
+    assert summary["counters"]["step"] == STEPS
+    runs = [tmp_path / "cli", tmp_path / "api"]
+    cli_rows, api_rows = (read_metrics(out / "metrics.jsonl") for out in runs)
+    assert [_stable(r) for r in cli_rows] == [_stable(r) for r in api_rows]
+    cli_cfg, api_cfg = (json.loads((out / "config.json").read_text()) for out in runs)
+    assert cli_cfg == api_cfg
+    cli_info, api_info = (json.loads((out / "run_info.json").read_text()) for out in runs)
+    assert set(cli_info) == set(api_info) >= {"precision", "device", "torch", "machine", "resumed"}
+    assert cli_info["precision"] == api_info["precision"] == "fp32" and api_info["resumed"] is False

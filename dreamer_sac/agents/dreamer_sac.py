@@ -195,7 +195,7 @@ def build_sac_rows(agent: "DreamerSACAgent", posterior, batch: SequenceBatch) ->
                 kept = torch.arange(L, device=stops.device).view(L, 1) < stops.view(1, N)
             sel = kept.reshape(L * N)
         parts_feat.append(ifeat[:-1].reshape(L * N, F)[sel])
-        parts_action.append(iaction.reshape(L * N, -1)[sel])
+        parts_action.append(iaction.reshape(L * N, iaction.shape[-1])[sel])
         parts_target.append(y.reshape(L * N)[sel])
         n_imag = parts_target[-1].shape[0]
         if n_imag:

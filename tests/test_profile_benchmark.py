@@ -70,3 +70,17 @@ def test_profile_quick(tmp_path):
 
     md = out.with_suffix(".md").read_text()
     assert "| wm.backward |" in md and "GFLOP/s" in md and "load average" in md
+
+
+def test_markdown_keeps_the_candidates_section(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("profile_benchmark", ROOT / "benchmarks" / "profile.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    md = tmp_path / "p.md"
+    md.write_text("# old table\n\n" + mod.CANDIDATES_HEADER + "\n\nhand-written\n")
+    mod.write_markdown(md, "# new table\n")
+    assert md.read_text() == "# new table\n\n" + mod.CANDIDATES_HEADER + "\n\nhand-written\n"
+    mod.write_markdown(tmp_path / "q.md", "# only\n")
+    assert (tmp_path / "q.md").read_text() == "# only\n"

@@ -259,7 +259,6 @@ def _is_aten(e):
 def profiler_pass(step, rec, iters):
     """Per row (median over the profiled iterations): top-level aten op count and summed aten self
     CPU ms; the world model's backward by module; the op time of a whole iteration."""
-    import torch
     from torch.profiler import ProfilerActivity, profile
 
     rec.record_functions = True
@@ -334,7 +333,6 @@ def profiler_pass(step, rec, iters):
     backward_by_module = {m: sum(b.get(m, 0.0) for b in bw) / bw_total if bw_total else 0.0 for m in modules}
     iteration_op_fraction = sum(sum(u.values()) for u in op_us[:n]) / (sum(w[0] for w in walls[:n]) * 1e6)
     top = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=30)
-    del torch
     return rows, backward_by_module, iteration_op_fraction, top
 
 
@@ -381,14 +379,12 @@ def peaks(agent, rows, quick=False):
             layers.append((f"encoder.conv{conv_i}", m, (rows, c, h, w), conv_i > 0, enc.channels_last))
             conv_i += 1
     sizes = list(enc.sizes)[::-1]
-    c_in = dec.first_shape[0]
     dec_i = 0
     for m in dec.deconvs:
         if isinstance(m, nn.ConvTranspose2d):
             h, w = sizes[dec_i]
             layers.append((f"decoder.deconv{dec_i}", m, (rows, m.in_channels, h, w), True, dec.channels_last))
             dec_i += 1
-    del c_in
     results = {}
     tot_flops = tot_time = tot_fwd_flops = tot_fwd_time = 0.0
     for name, mod, shape, input_grad, cl in layers:

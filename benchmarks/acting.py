@@ -40,9 +40,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 # (label, preset, extra overrides): which agents act in the process of each image size
+# every case of one size renders the same env, so each sets its image size when its preset's differs
 CASES = {
     84: [("paper", "paper", [])],
-    64: [("cpu", "cpu", []), ("paper@64", "paper", ["env.image_size=64"])],
+    64: [("cpu@64", "cpu", ["env.image_size=64"]), ("paper@64", "paper", ["env.image_size=64"])],
+    48: [("cpu", "cpu", [])],
 }
 
 
@@ -235,7 +237,7 @@ def memory(args):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", type=int, nargs="+", default=[84, 64])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[84, 64, 48], choices=sorted(CASES))
     ap.add_argument("--steps", type=int, default=150)
     ap.add_argument("--warmup", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (training acts with 1: the simulator has its own worker)")

@@ -104,6 +104,7 @@ def test_scaling_benchmark_imagined_rows_are_b_t_h(tmp_path):
 
 
 def test_summarize_renders_the_committed_results():
+    """benchmarks/summarize.py renders the committed speed results into results/README.md's tables."""
     sys.path.insert(0, str(BENCH))
     try:
         import summarize
@@ -245,3 +246,74 @@ def test_checkpoint_screen_compares_arms_at_one_step_with_hand_computed_means_an
         cs.summarise({"fp32": [a[0], a[0]], "bf16": b}, step=3000)
     with pytest.raises(SystemExit, match="--rule 'fp32'"):
         cs.summarise({"fp32": a, "bf16": b}, step=3000, rule="fp32")
+
+
+# ------------------------------------------------------------------ every maintained script still runs
+def test_every_benchmark_script_is_listed_in_the_readme_and_has_a_test():
+    """benchmarks/README.md lists every script in benchmarks/, and every script is named by a test
+    (here or in the test files that cover one script each)."""
+    readme = (BENCH / "README.md").read_text()
+    scripts = sorted(p.name for p in BENCH.iterdir() if p.suffix in (".py", ".sh"))
+    assert [s for s in scripts if f"`{s}`" not in readme] == []
+    tests = "".join(p.read_text() for p in (ROOT / "tests").glob("test_*.py"))
+    assert [s for s in scripts if s not in tests] == []
+
+
+@pytest.mark.parametrize("script", ["run_all.sh", "ablate_hot_path.sh"])
+def test_the_shell_runners_parse_and_call_only_what_exists(script):
+    """run_all.sh / ablate_hot_path.sh: valid bash; every benchmarks/*.py they call exists, and every
+    --ab variant they pass is one iteration.py knows."""
+    import re
+
+    text = (BENCH / script).read_text()
+    subprocess.run(["bash", "-n", str(BENCH / script)], check=True)
+    called = set(re.findall(r"benchmarks/(\w+\.py)", text))
+    assert called and all((BENCH / c).is_file() for c in called), called
+    sys.path.insert(0, str(BENCH))
+    try:
+        import iteration
+    finally:
+        sys.path.remove(str(BENCH))
+    assert set(re.findall(r"--ab (\w+)", text)) <= set(iteration.VARIANTS)
+
+
+def test_layer_norm_bf16_accuracy_runs_and_writes_its_json(tmp_path):
+    out = tmp_path / "ln.json"
+    subprocess.run([sys.executable, str(BENCH / "layer_norm_bf16.py"), "--skip-time", "--threads", "1", "--out", str(out)],
+                   cwd=ROOT, check=True, capture_output=True, text=True, timeout=300)
+    d = json.loads(out.read_text())
+    assert d and "accuracy" in json.dumps(d)
+
+
+def test_fake_task_trains_and_evaluates_four_ways_at_tiny_size(monkeypatch):
+    """benchmarks/fake_task.py's one run (train on the fake task, evaluate the four latent/action
+    modes), with the learning test's config cut to 40 updates."""
+    sys.path.insert(0, str(BENCH))
+    try:
+        import fake_task
+        import test_learning
+    finally:
+        sys.path.remove(str(BENCH))
+    sets = [s for s in test_learning.SETS if not s.startswith(("train.total_steps", "train.final_eval_episodes"))]
+    monkeypatch.setattr(test_learning, "SETS", sets + ["train.total_steps=240"])
+    evaluate_modes = fake_task.evaluate_modes
+    monkeypatch.setattr(fake_task, "evaluate_modes", lambda run: evaluate_modes(run, episodes=2))
+    r = fake_task.one(0, "fp32")
+    assert r["updates"] == 40 and set(r["eval_modes"]) == set(fake_task.MODES)
+
+
+def test_sheeprl_update_parses_its_arguments_without_sheeprl():
+    """benchmarks/sheeprl_update.py runs inside .bench_env (SheepRL); here only its command line."""
+    r = subprocess.run([sys.executable, str(BENCH / "sheeprl_update.py"), "--help"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0 and "--serve" in r.stdout and "--precision" in r.stdout
+
+
+@pytest.mark.slow
+def test_acting_times_a_few_metadrive_steps(tmp_path):
+    """benchmarks/acting.py with MetaDrive at a tiny size: the agent's time against the env step."""
+    out = tmp_path / "acting.json"
+    subprocess.run([sys.executable, str(BENCH / "acting.py"), "--sizes", "48", "--steps", "3", "--warmup", "1",
+                    "--out", str(out)], cwd=ROOT, check=True, capture_output=True, text=True, timeout=600)
+    d = json.loads(out.read_text())
+    assert [r["image_size"] for r in d["results"]] == [48] and "cpu" in d["results"][0]["agents"]

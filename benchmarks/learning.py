@@ -9,13 +9,13 @@ checkpoints on the 50 test scenarios right after its training (before the next o
 
     # a new Dreamer-SAC against the SAC runs of the measurement above (SAC's code unchanged)
     python benchmarks/learning.py --minutes 60 --seeds 0 1 2 --algos dreamer-sac sac --max-runs 1 \
-        --reference sac=lab/cpu-preset-learning/final_276d1e1 --out benchmarks/results/learning_cpu/final_<commit>
+        --reference sac=lab/cpu-preset-learning/final_276d1e1 --out lab/QUESTION/final_<commit>
 
     # a screen of one change to Dreamer-SAC against an earlier measurement of the same algorithm:
     # the arm `dreamer-sac@base` is read from DIR's dreamer-sac_s<seed> runs (labelled, never trained)
     python benchmarks/learning.py --minutes 60 --seeds 0 1 2 --algos dreamer-sac dreamer-sac@base --max-runs 2 \
         --set env.random_start=0.25 --reference dreamer-sac@base=lab/cpu-preset-learning/final_sac_91f16e1 \
-        --out benchmarks/results/learning_cpu/final_rs025_<commit>
+        --out lab/QUESTION/final_rs025_<commit>
 
     python benchmarks/learning.py --minutes 40 --parallel  # the old single-seed runs, both algorithms at once
 

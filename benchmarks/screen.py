@@ -3,7 +3,7 @@ env steps on their evaluations (issue 12: "a table with every seed's numbers per
 
     python benchmarks/screen.py --arm new=/work/runs/new_s0,/work/runs/new_s1,/work/runs/new_s2 \
         --arm old=/work/runs/old_s0,/work/runs/old_s1,/work/runs/old_s2 \
-        --out benchmarks/results/learning_cpu/screen_decode_mask --title "..." --command "..."
+        --out lab/early-screens/screen_decode_mask --title "..." --command "..."
 
 Reads each run's ``metrics.jsonl`` (``eval/*`` records: the periodic evaluations and the final
 one) and ``config.json``; writes ``OUT.json`` (every seed's numbers at every evaluated step, the

@@ -1,4 +1,4 @@
-"""benchmarks/profile.py --quick: the profile's JSON and markdown have the promised structure."""
+"""benchmarks/profile_iteration.py --quick: the profile's JSON and markdown have the promised structure."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_profile_quick(tmp_path):
     out = tmp_path / "profile.json"
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "profile.py"), "--quick", "--threads", "1",
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "profile_iteration.py"), "--quick", "--threads", "1",
                            "--out", str(out)], capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
     res = json.loads(out.read_text())
@@ -75,7 +75,7 @@ def test_profile_quick(tmp_path):
 def test_markdown_keeps_the_candidates_section(tmp_path):
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("profile_benchmark", ROOT / "benchmarks" / "profile.py")
+    spec = importlib.util.spec_from_file_location("profile_benchmark", ROOT / "benchmarks" / "profile_iteration.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     md = tmp_path / "p.md"

@@ -2,9 +2,9 @@
 this CPU, against the machine's measured fp32 peak.
 
     # the cpu preset, both cores, fp32 (the profile)
-    python benchmarks/profile.py --preset cpu --out benchmarks/results/profile_cpu.json
+    python benchmarks/profile_iteration.py --preset cpu --out benchmarks/results/profile_cpu.json
     # a smoke run (debug preset, 2 iterations; tests/test_profile_benchmark.py)
-    python benchmarks/profile.py --quick --out /tmp/profile.json
+    python benchmarks/profile_iteration.py --quick --out /tmp/profile.json
 
 One iteration is ``DreamerSACAgent.update(replay)`` on a replay of random rows, built as
 ``benchmarks/iteration.py`` builds it (``build_ours``). Nothing in the package is changed: the
@@ -569,7 +569,7 @@ def main(argv=None) -> int:
     wm_gflop = sum(flops[r] for r in wm_rows) / 1e9
     wm_gflops = wm_gflop / (wm_ms / 1e3)
     res = {
-        "command": "python benchmarks/profile.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": "python benchmarks/profile_iteration.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "machine": machine_description(), "torch": torch.__version__, "threads": torch.get_num_threads(),
         "preset": args.preset, "sets": list(args.set), "precision": info["precision"],
         "iters": args.iters, "warmup": args.warmup, "profile_iters": args.profile_iters,

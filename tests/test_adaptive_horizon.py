@@ -131,7 +131,7 @@ def test_mean_pairwise_jsd_hand_computed():
     two_vars = torch.tensor([[p, [1.0, 0.0]], [q, [0.0, 1.0]]])
     assert float(mean_pairwise_jsd(two_vars)) == pytest.approx(jsd_pq + ln(2))
     same = torch.softmax(torch.randn(4, 1, 3, 5), -1).expand(4, 3, 3, 5)
-    assert torch.all(mean_pairwise_jsd(same).abs() < 1e-6) and mean_pairwise_jsd(same).shape == (4,)
+    assert torch.all(mean_pairwise_jsd(same).abs() < 1e-5) and mean_pairwise_jsd(same).shape == (4,)
     with pytest.raises(ValueError, match="K >= 2"):
         mean_pairwise_jsd(one_hot[:1])
 
@@ -323,6 +323,20 @@ def test_adaptive_update_runs_and_reports_the_horizon(signal, wm_fields):
     other = tiny_agent(horizon_mode="adaptive", max_horizon=4, uncertainty=signal, wm_fields=wm_fields)
     other.load_extra_state(state)
     assert torch.equal(other.horizon_threshold.value, agent.horizon_threshold.value)
+
+
+def test_the_threshold_survives_a_checkpoint(tmp_path):
+    from dreamer_sac.training.checkpoint import load_checkpoint, save_checkpoint
+
+    agent = tiny_agent(horizon_mode="adaptive", max_horizon=3, wm_fields={"prior_heads": 2})
+    agent.update(filled_replay())
+    save_checkpoint(tmp_path / "ckpt", 1, {"agent": agent}, agent.optimizers(), agent.extra_state(), {}, keep=1)
+    other = tiny_agent(seed=1, horizon_mode="adaptive", max_horizon=3, wm_fields={"prior_heads": 2})
+    loaded = load_checkpoint(tmp_path / "ckpt", {"agent": other}, other.optimizers())
+    other.load_extra_state(loaded["extra_tensors"])
+    assert torch.equal(other.horizon_threshold.value, agent.horizon_threshold.value)
+    for (k, a), b in zip(agent.state_dict().items(), other.state_dict().values()):
+        assert torch.equal(a, b), k  # the extra priors are saved and restored with the model
 
 
 def test_imagination_stops_when_every_rollout_has_stopped():

@@ -139,17 +139,22 @@ def mean_pairwise_jsd(probs: torch.Tensor) -> torch.Tensor:
     """Mean over the K(K-1)/2 pairs i < j of the Jensen-Shannon divergence between K factorised
     categoricals, each summed over its ``stoch`` variables (nats)::
 
-        JSD(P, Q) = 1/2 KL(P || M) + 1/2 KL(Q || M),   M = (P + Q) / 2
+        JSD(P, Q) = 1/2 KL(P || M) + 1/2 KL(Q || M) = H(M) - (H(P) + H(Q)) / 2,   M = (P + Q) / 2
 
-    ``probs``: (..., K, stoch, classes) with K >= 2 -> (...). Zero probabilities are exact (xlogy)."""
+    (the entropy form: each head's entropy once, one log per pair). ``probs``: (..., K, stoch,
+    classes) with K >= 2 -> (...). A zero probability contributes 0 (0 log 0 = 0)."""
     K = probs.shape[-3]
     if K < 2:
         raise ValueError(f"mean_pairwise_jsd needs K >= 2 distributions, got {K}")
+    tiny = torch.finfo(probs.dtype).tiny
+
+    def entropy(p: torch.Tensor) -> torch.Tensor:
+        return -(p * p.clamp_min(tiny).log()).sum((-2, -1))
+
     i, j = torch.triu_indices(K, K, 1, device=probs.device)
-    p, q = probs[..., i, :, :], probs[..., j, :, :]  # (..., pairs, stoch, classes)
-    m = 0.5 * (p + q)
-    half_kl = lambda a: (torch.xlogy(a, a) - torch.xlogy(a, m)).sum((-2, -1))  # noqa: E731
-    return (0.5 * half_kl(p) + 0.5 * half_kl(q)).mean(-1)
+    h = entropy(probs)  # (..., K)
+    h_mix = entropy(0.5 * (probs[..., i, :, :] + probs[..., j, :, :]))  # (..., pairs)
+    return (h_mix - 0.5 * (h[..., i] + h[..., j])).mean(-1)
 
 
 class PriorEnsemble(nn.Module):

@@ -19,9 +19,10 @@ install: $(VENV)/.installed
 test: install
 	$(PY) -m pytest -q
 
-## make test-fast: the quick loop (skips tests marked slow)
+## make test-fast: the quick loop: skips the tests that need the simulator or take long (markers
+## `simulator`, `long`); metadrive cannot be imported in it, so an unmarked simulator test fails loudly
 test-fast: install
-	$(PY) -m pytest -q -m "not slow"
+	DREAMER_SAC_NO_SIMULATOR=1 $(PY) -m pytest -q -m "not simulator and not long"
 
 ## make demo: train the cpu preset briefly, evaluate on the test scenarios (driving GIF), render the world
 ## model's open-loop imagination (imagine_test.gif), write a report showing both

@@ -1,8 +1,31 @@
 import os
+import sys
 
 import pytest
 
 os.environ.setdefault("OMP_NUM_THREADS", "2")
+
+
+class _NoSimulator:
+    """DREAMER_SAC_NO_SIMULATOR=1 (make test-fast): importing metadrive fails, so a test that needs
+    the simulator but lacks the ``simulator`` marker fails loudly instead of slowing the fast loop."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "metadrive" or name.startswith("metadrive."):
+            raise ImportError(f"{name}: the simulator is off in this run (DREAMER_SAC_NO_SIMULATOR=1); "
+                              f"mark the test @pytest.mark.simulator")
+        return None
+
+
+if os.environ.get("DREAMER_SAC_NO_SIMULATOR") == "1":
+    sys.meta_path.insert(0, _NoSimulator())
+
+
+def pytest_collection_modifyitems(items):
+    """A test that takes the real-simulator fixture is a simulator test, marked or not."""
+    for item in items:
+        if "driving_env" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.simulator)
 
 
 class _OneEngine:

@@ -41,7 +41,7 @@ def _run_example(cwd: Path) -> subprocess.CompletedProcess:
                           timeout=900, env=env)
 
 
-@pytest.mark.slow
+@pytest.mark.simulator
 def test_api_example_runs(tmp_path):
     proc = _run_example(tmp_path)
     if proc.returncode < 0:

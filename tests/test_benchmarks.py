@@ -23,7 +23,7 @@ def run_iteration(tmp_path, *extra):
     return json.loads(out.read_text())
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_iteration_benchmark_ab_counts_rows_and_phases(tmp_path):
     d = run_iteration(tmp_path, "--ab", "cat_critic", "--channels", "3")
     ours, base = d["sides"]["ours"], d["sides"]["baseline"]
@@ -39,7 +39,7 @@ def test_iteration_benchmark_ab_counts_rows_and_phases(tmp_path):
     assert d["ratios"]["ours_over_baseline_median"] == pytest.approx(ours["full"]["median"] / base["full"]["median"])
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_iteration_benchmark_ab_set_gives_the_baseline_side_its_own_config(tmp_path):
     """--ab-set: two configs of the same code alternate in one run (issue 12: a decoder-size knob
     priced against the preset); only the baseline side gets the override."""
@@ -68,7 +68,7 @@ def test_iteration_benchmark_rejects_a_bad_ab_set_before_starting_workers(capsys
     assert "--ab-set: only for the A/B comparison, not with --scaling" in capsys.readouterr().err
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_wm_components_times_the_update_and_prices_encoder_and_decoder(tmp_path):
     """Issue 12, cause 4: benchmarks/wm_components.py times the world-model update, the image
     encoder and the image decoder at a preset's sizes (here debug at 16x16) and counts their
@@ -149,7 +149,7 @@ def test_device_check_names_a_bad_mode_and_a_missing_out():
     assert r.returncode != 0 and "set OUT" in r.stderr
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_device_check_smoke_on_cpu_writes_what_it_promises(tmp_path):
     """The prepared GPU check, at toy sizes on the CPU: the three JSON files and the log, and the
     training rates are the run's own counters."""
@@ -309,7 +309,7 @@ def test_sheeprl_update_parses_its_arguments_without_sheeprl():
     assert r.returncode == 0 and "--serve" in r.stdout and "--precision" in r.stdout
 
 
-@pytest.mark.slow
+@pytest.mark.simulator
 def test_acting_times_a_few_metadrive_steps(tmp_path):
     """benchmarks/acting.py with MetaDrive at a tiny size: the agent's time against the env step."""
     out = tmp_path / "acting.json"

@@ -59,7 +59,7 @@ def test_import_dreamer_sac_registers_the_env_cheaply():
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
 
 
-@pytest.mark.slow
+@pytest.mark.simulator
 def test_gymnasium_make_after_import_dreamer_sac():
     code = ("import gymnasium, dreamer_sac\n"
             "env = gymnasium.make('DreamerSAC/MetaDrive-CC-v0', scenarios='test')\n"
@@ -97,6 +97,9 @@ def test_checkpoint_errors(run_dir, tmp_path, capsys, no_simulator):
     _one_line_error(capsys, cli_main(["eval", str(notrun)]), "no checkpoint")
 
 
+_READS_METADRIVE = pytest.mark.simulator  # checked against MetaDrive's own config: imports metadrive
+
+
 @pytest.mark.parametrize("argv, needles", [
     (["--seeds", "5049-5000"], ["--seeds", "first"]),
     (["--seeds", "a-b"], ["--seeds", "5000-5049"]),
@@ -107,9 +110,10 @@ def test_checkpoint_errors(run_dir, tmp_path, capsys, no_simulator):
     (["--set", "env.no_such=1"], ["unknown config key"]),
     (["--set", "world_model.deter=8"], ["only the task", "env.*"]),
     (["--set", "env.image_size=48"], ["trained on env.image_size=32"]),
-    (["--set", "env.metadrive.acident_prob=0.5"], ["not a MetaDrive", "accident_prob"]),
-    (["--set", "env.metadrive.map=CCC"], ["set by this package", "env.map"]),
-    (["--set", "env.metadrive.accident_prob=lots"], ["expected a number"]),
+    pytest.param(["--set", "env.metadrive.acident_prob=0.5"], ["not a MetaDrive", "accident_prob"],
+                 marks=_READS_METADRIVE),
+    pytest.param(["--set", "env.metadrive.map=CCC"], ["set by this package", "env.map"], marks=_READS_METADRIVE),
+    pytest.param(["--set", "env.metadrive.accident_prob=lots"], ["expected a number"], marks=_READS_METADRIVE),
     (["--set", "horizon"], ["key=value"]),
     (["--episodes", "0"], ["--episodes"]),
 ])
@@ -124,6 +128,7 @@ def test_bad_imagine_flags_and_model_free_runs(run_dir, tmp_path, capsys, no_sim
     _one_line_error(capsys, cli_main(["imagine", str(sac)]), "no world model")
 
 
+@pytest.mark.simulator  # checks options against MetaDrive's own config (imports metadrive)
 def test_train_and_config_take_metadrive_options(tmp_path, capsys):
     assert cli_main(["config", "--preset", "debug", "--set", "env.metadrive.accident_prob=0.25"]) == 0
     printed = capsys.readouterr().out
@@ -161,7 +166,7 @@ def test_metadrive_options_checked_and_typed_against_given_defaults():
         check_metadrive_options({"traffic_density": "1"}, defaults)
 
 
-@pytest.mark.slow  # imports MetaDrive (a few seconds)
+@pytest.mark.simulator  # imports MetaDrive (a few seconds)
 def test_block_letters_and_option_check_match_the_installed_metadrive():
     from metadrive.component.algorithm.blocks_prob_dist import PGBlockDistConfig
     from metadrive.utils.registry import get_metadrive_class
@@ -171,6 +176,7 @@ def test_block_letters_and_option_check_match_the_installed_metadrive():
         {"accident_prob": 0.5, "random_traffic": True}
 
 
+@pytest.mark.simulator  # checks options against MetaDrive's own config (imports metadrive)
 def test_eval_task_records_exactly_what_is_evaluated():
     base = EnvConfig(image_size=32)
     plain = make_eval_task(base, "test")
@@ -213,7 +219,7 @@ def test_end_states_and_their_rates():
 
 
 # ----------------------------------------------------------------------------- slow: real simulator
-@pytest.mark.slow
+@pytest.mark.simulator
 def test_eval_with_overrides_records_the_task_and_keeps_stderr_clean(run_dir, tmp_path):
     """One real evaluation (2 short episodes) in a fresh process: the JSON records the task and the
     end states, and the simulator worker prints no ALSA / SDL lines."""

@@ -10,7 +10,7 @@ import pytest
 from dreamer_sac.envs import ENV_ID, SCENARIO_SETS, EnvConfig
 from dreamer_sac.envs.rewards import efficiency_reward, lane_reward, terminal_reward
 
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.simulator
 
 
 # ----------------------------------------------------------------------------- pure reward math

@@ -108,3 +108,18 @@ def test_evaluate_policy_asks_the_agent_for_the_deterministic_or_the_exploring_p
     agent = Agent()
     evaluate_policy(agent, Env(), 1, 1)
     assert agent.calls == [False] * 3
+
+
+def test_the_eval_record_names_the_road_driven_in_one_place():
+    """``--map CCC`` drives CCC: the record's ``map`` and ``env.map`` agree (and on the long set
+    both name the long road), so no reader can take the training road for the one driven."""
+    from dreamer_sac.envs.config import EnvConfig
+    from dreamer_sac.training.evaluation import make_eval_task
+
+    env = EnvConfig()
+    task = make_eval_task(env, "test", map="CCC").describe()
+    assert task["map"] == task["env"]["map"] == "CCC"
+    plain = make_eval_task(env, "test").describe()
+    assert plain["map"] == plain["env"]["map"] == env.map
+    long = make_eval_task(env, "long").describe()
+    assert long["map"] == long["env"]["map"] == env.long_map != env.map

@@ -242,7 +242,7 @@ def test_ray_backend_runs_the_same_commands_as_ray_tasks(tmp_path, monkeypatch):
 
 
 # ----------------------------------------------------------------------------- the real thing
-@pytest.mark.slow
+@pytest.mark.simulator
 def test_debug_horizon_grid_then_report_end_to_end(tmp_path):
     """One real cell (MetaDrive, debug preset, 60 env steps) through the CLI, then the report."""
     env = dict(os.environ, **{grid.CELLS_ENV: "H1", "OMP_NUM_THREADS": "1"})

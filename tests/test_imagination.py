@@ -91,7 +91,7 @@ def test_report_embeds_the_imagination_next_to_the_driving_gif(tmp_path):
     assert "open-loop steps" in text and "0.250" in text
 
 
-@pytest.mark.slow
+@pytest.mark.simulator
 def test_imagine_command_on_the_real_task(tmp_path):
     run = make_untrained_run(tmp_path / "run")
     assert cli_main(["imagine", str(run), "--context", "3", "--horizon", "6"]) == 0

@@ -25,7 +25,7 @@ from dreamer_sac.agents import dreamer_sac as ds
 from dreamer_sac.envs.config import EnvConfig
 from dreamer_sac.envs.fake import FakeDrivingEnv
 
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.long
 
 SETS = [
     "env.kind=fake", "env.image_size=16", "env.horizon=30",

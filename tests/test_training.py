@@ -52,7 +52,7 @@ def test_resume_refuses_overrides_and_missing_runs(tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------- slow: real simulator
-@pytest.mark.slow
+@pytest.mark.simulator
 def test_debug_preset_trains_end_to_end_and_is_deterministic(tmp_path):
     runs = []
     for name in ("a", "b"):
@@ -70,7 +70,7 @@ def test_debug_preset_trains_end_to_end_and_is_deterministic(tmp_path):
     assert (runs[0] / "checkpoints" / "latest").exists() and (runs[0] / "replay" / "manifest.json").exists()
 
 
-@pytest.mark.slow
+@pytest.mark.simulator
 def test_sigkill_then_resume_loses_at_most_one_interval(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "dreamer_sac.cli", "train", "--preset", "debug", "--out", str(out), "--no-progress",
@@ -111,7 +111,7 @@ def test_sigkill_then_resume_loses_at_most_one_interval(tmp_path):
     assert len(episodes) == len(set(episodes))
 
 
-@pytest.mark.slow
+@pytest.mark.simulator
 def test_nonfinite_loss_stops_with_name_after_saving(tmp_path, monkeypatch):
     from dreamer_sac.agents import dreamer_sac as ds
     from dreamer_sac.utils.guards import NonFiniteError
@@ -136,7 +136,7 @@ def test_nonfinite_loss_stops_with_name_after_saving(tmp_path, monkeypatch):
     assert summary["counters"]["skipped_updates"] == 1
 
 
-@pytest.mark.slow
+@pytest.mark.simulator
 def test_dead_simulator_worker_is_restarted_and_episode_dropped(tmp_path, monkeypatch):
     from dreamer_sac.training import loop
 
@@ -175,19 +175,19 @@ def _flaky_start(fail: dict):
     return FlakyStart
 
 
-@pytest.mark.slow
+@pytest.mark.simulator
 def test_simulator_that_dies_while_starting_is_started_once_more(tmp_path, monkeypatch, capsys):
     """MetaDrive rarely segfaults while its engine starts (exit code -11 before the first reset).
     The trainer counts it in worker_restarts and starts the worker once more: at the beginning of a
     run, and when it replaces a worker that died. Two failed starts in a row stop the run with the
     worker's error."""
-    from dreamer_sac.training import loop
+    from dreamer_sac.training import callbacks, loop
 
     fail = {"train-env": 1}
 
     FlakyStart = _flaky_start(fail)
 
-    monkeypatch.setattr(loop, "EnvWorker", FlakyStart)
+    monkeypatch.setattr(callbacks, "EnvWorker", FlakyStart)
     out = tmp_path / "first"
     assert _train(out, "train.total_steps=60", "train.prefill=30") == 0
     counters = json.loads((out / "train_summary.json").read_text())["counters"]
@@ -215,19 +215,19 @@ def test_simulator_that_dies_while_starting_is_started_once_more(tmp_path, monke
     assert "died during 'start' (exit code -11)" in capsys.readouterr().err
 
 
-@pytest.mark.slow
+@pytest.mark.simulator
 def test_evaluation_worker_that_dies_mid_evaluation_is_replaced_with_the_start_retry(tmp_path, monkeypatch, capsys):
     """The evaluation worker dies during the final evaluation; its replacement's first start fails
     too (as MetaDrive's rarely does). The replacement goes through the same start-with-one-retry as
     the first worker, the evaluation is repeated once and completes: two restarts counted, the final
     evaluation on its episodes."""
-    from dreamer_sac.training import loop
+    from dreamer_sac.training import callbacks
 
     fail = {}
 
     FlakyStart = _flaky_start(fail)
 
-    original = loop.evaluate_policy
+    original = callbacks.evaluate_policy
     calls = {"n": 0}
 
     def dies_once(agent, worker, *args, **kwargs):
@@ -238,8 +238,8 @@ def test_evaluation_worker_that_dies_mid_evaluation_is_replaced_with_the_start_r
             fail["eval-test-env"] = 1
         return original(agent, worker, *args, **kwargs)
 
-    monkeypatch.setattr(loop, "EnvWorker", FlakyStart)
-    monkeypatch.setattr(loop, "evaluate_policy", dies_once)
+    monkeypatch.setattr(callbacks, "EnvWorker", FlakyStart)
+    monkeypatch.setattr(callbacks, "evaluate_policy", dies_once)
     out = tmp_path / "run"
     assert _train(out, "train.total_steps=40", "train.prefill=30", "train.eval_every=0", "train.final_eval_episodes=2") == 0
     printed = capsys.readouterr().out
@@ -251,7 +251,7 @@ def test_evaluation_worker_that_dies_mid_evaluation_is_replaced_with_the_start_r
     assert final and final[-1]["eval/episodes"] == 2
 
 
-@pytest.mark.slow
+@pytest.mark.simulator
 @pytest.mark.parametrize("algo", [a for a in registry.names() if a != "dreamer-sac"])
 def test_every_baseline_trains_end_to_end_on_the_real_task(tmp_path, algo):
     out = tmp_path / algo

@@ -10,7 +10,7 @@ from dreamer_sac.replay import ReplayRow, SequenceReplay
 from dreamer_sac.world_model.config import WorldModelConfig
 from dreamer_sac.world_model.model import WorldModel
 
-pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_thread")]
+pytestmark = [pytest.mark.simulator, pytest.mark.usefixtures("one_thread")]
 
 
 def collect(env, replay, steps, rng):

@@ -213,10 +213,13 @@ class EvalTask:
 
     def describe(self) -> Dict[str, Any]:
         first, last = self.scenarios.seeds
-        return {"label": self.label, "scenario_set": self.scenarios.name, "map": self.scenarios.road(self.env),
+        road = self.scenarios.road(self.env)
+        env = asdict(self.env)
+        env["map"] = road  # the road driven, whichever chose it (--map, env.map, or env.long_map for `long`)
+        return {"label": self.label, "scenario_set": self.scenarios.name, "map": road,
                 "seeds": [first, last], "num_scenarios": self.scenarios.num_scenarios,
                 "traffic_density": self.env.traffic_density, "horizon": self.env.horizon,
-                "metadrive": dict(self.env.metadrive), "overrides": list(self.overrides), "env": asdict(self.env)}
+                "metadrive": dict(self.env.metadrive), "overrides": list(self.overrides), "env": env}
 
     def markdown(self) -> str:
         d = self.describe()

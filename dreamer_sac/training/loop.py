@@ -31,17 +31,18 @@ import numpy as np
 import torch
 
 from dreamer_sac.agents.base import Agent, random_actions
-from dreamer_sac.envs.config import SCENARIO_SETS
-from dreamer_sac.envs.workers import EnvFactory, EnvWorker, LocalEnv, WorkerError
+from dreamer_sac.envs.workers import EnvFactory, LocalEnv, WorkerError
 from dreamer_sac.data import ReplayRow
 from dreamer_sac.replay import SequenceReplay
+from dreamer_sac.training.callbacks import (Evaluator, ModelSelection, PeriodicCheckpoint, PeriodicEvaluation,
+                                            start_worker)
 from dreamer_sac.training.checkpoint import latest_checkpoint, load_checkpoint, restore_rng, save_checkpoint
 from dreamer_sac.training.config import TrainConfig
-from dreamer_sac.training.evaluation import EpisodeStats, evaluate_policy, summarize_episodes
+from dreamer_sac.training.evaluation import EpisodeStats
 from dreamer_sac.utils.guards import NonFiniteError
 from dreamer_sac.training.logger import Logger
+from dreamer_sac.training.progress import Progress
 from dreamer_sac.training.schedule import ConfigSchedule, ScheduleEntry
-from dreamer_sac.training.selection import Selection
 from dreamer_sac.utils.atomic import atomic_write_json, json_safe
 from dreamer_sac.utils import timing
 from dreamer_sac.utils.rundir import RunDir
@@ -157,10 +158,13 @@ class Trainer:
             self._close_open_episode()
         # on-policy agents learn from their own actions only: no random prefill for them
         self.prefill = 0 if agent.on_policy else tcfg.prefill
-        self._eval_workers: Dict[str, EnvWorker] = {}  # scenario set -> its evaluation worker, kept
-        self.selection = self._load_selection(resume)
+        self.evaluator = Evaluator(make_env, tcfg.env_timeout, self.counters, replay.reward_parts)
+        self.selection = ModelSelection.restored(tcfg, self.files, None if resume is None else resume.step)
+        # after each env step, in this order (callbacks.py)
+        self.callbacks = [PeriodicEvaluation(tcfg.eval_every, tcfg.eval_episodes, tcfg.total_steps), self.selection,
+                          PeriodicCheckpoint(tcfg.checkpoint_every)]
         self._train_env = None
-        self._pbar = None
+        self._pbar: Optional[Progress] = None
         self._acc = _MeanAccumulator()
         self.schedule = schedule
         if schedule is not None:
@@ -186,29 +190,25 @@ class Trainer:
                     self._episode.obs, self._episode.is_first = step.next_obs, False
                     self._episode.prev_action = step.action.astype(np.float32)
                 self._log_progress()
-                self._evaluate_due()
-                self._validate_due()
-                self._checkpoint_due()
+                for callback in self.callbacks:
+                    callback.on_step(self, self.counters["step"])
         except NonFiniteError as exc:
             path = self._checkpoint()
             raise TrainingStopped(f"stopped at env step {self.counters['step']}: {exc}. The last good state is saved "
                                   f"in {path}; set train.nonfinite=skip to skip such updates instead.") from exc
         finally:
-            if self._pbar is not None:
-                self._pbar.close()
+            self._pbar.close()
         return self._finish(stop_reason)
 
     # ------------------------------------------------------------------ the loop's helpers
     def _start(self) -> None:
         counters = self.counters
         self._start_wall = time.perf_counter() - counters["wall_time"]
-        self._deadline = None if self.minutes is None else time.perf_counter() + 60.0 * self.minutes
+        started = time.perf_counter()
+        self._deadline = None if self.minutes is None else started + 60.0 * self.minutes
+        self._pbar = Progress(self.tcfg.total_steps, counters["step"], self.minutes, self.config.get("algo", ""),
+                              enabled=self.progress, started=started)
         self._train_env = self._make_train_env()
-        if self.progress:
-            from tqdm import tqdm
-
-            self._pbar = tqdm(total=self.tcfg.total_steps, initial=counters["step"], unit="step", dynamic_ncols=True,
-                              desc=f"{self.config.get('algo', '')}")
         obs, _ = self._train_env.reset(seed=self.seed + counters["step"])
         self._new_episode(obs)
         self._last_return = float("nan")
@@ -268,8 +268,7 @@ class Trainer:
         self.agent.record(ep.obs, s.action, s.reward, s.terminated, s.truncated, s.next_obs)
         ep.stats.add(s.reward, s.info)
         self.counters["step"] += 1
-        if self._pbar is not None:
-            self._pbar.update(1)
+        self._pbar.advance()
 
     def _end_episode(self, s: _Step) -> None:
         """The final-observation row, the episode's metrics, a reset."""
@@ -294,24 +293,9 @@ class Trainer:
                        updates=counters["updates"], episodes=counters["episodes"],
                        replay_rows=len(self.replay), wall_time=now - self._start_wall)
         self.logger.log(step, metrics, "train")
-        if self._pbar is not None:
-            self._pbar.set_postfix(sps=f"{metrics['steps_per_s']:.1f}", ret=f"{self._last_return:.1f}",
-                                   upd=counters["updates"])
+        self._pbar.postfix(sps=f"{metrics['steps_per_s']:.1f}", ret=f"{self._last_return:.1f}",
+                           upd=str(counters["updates"]))
         self._last_log_step, self._last_log_time = step, now
-
-    def _evaluate_due(self) -> None:
-        step, tcfg = self.counters["step"], self.tcfg
-        if tcfg.eval_every and step % tcfg.eval_every == 0 and step < tcfg.total_steps:
-            self.logger.log(step, self.evaluate(tcfg.eval_episodes), "eval")
-
-    def _validate_due(self) -> None:
-        step, tcfg = self.counters["step"], self.tcfg
-        if tcfg.val_every and step >= tcfg.val_from and step % tcfg.val_every == 0 and step < tcfg.total_steps:
-            self._validate()
-
-    def _checkpoint_due(self) -> None:
-        if self.tcfg.checkpoint_every and self.counters["step"] % self.tcfg.checkpoint_every == 0:
-            self._checkpoint()
 
     def _schedule_changed(self, entry: ScheduleEntry, value: Any) -> None:
         print(f"[dreamer-sac] train.schedule: from env step {self.counters['step']}: {entry.key}={value!r}", flush=True)
@@ -324,20 +308,19 @@ class Trainer:
         self._checkpoint()
         self._train_env.close()
         final_episodes = tcfg.eval_episodes if tcfg.final_eval_episodes is None else tcfg.final_eval_episodes
-        if tcfg.val_every and counters["step"] >= tcfg.val_from:
-            self._validate()  # the final policy is a candidate too
+        self.selection.before_final(self)
         final = self.evaluate(final_episodes) if final_episodes > 0 else {}
         if final:
             self.logger.log(counters["step"], final, "eval")
-        best = self._evaluate_best(final, final_episodes) if tcfg.val_every else {}
+        best = self.selection.evaluate_best(self, final, final_episodes) if self.selection.active else {}
         from dreamer_sac.utils.machine import machine_description
 
         result = {"stop_reason": stop_reason, "counters": dict(counters), "final_eval": final,
                   "machine": machine_description(), "algo": self.config.get("algo"),
                   "preset": self.config.get("preset"), "seed": self.seed,
                   "precision": getattr(self.agent, "precision", "fp32"), "precision_requested": tcfg.precision}
-        if tcfg.val_every:
-            result.update(best_step=self.selection.best_step, best_val=self.selection.best, best_eval=best)
+        if self.selection.active:
+            result.update(**self.selection.summary(), best_eval=best)
         if self.schedule is not None and (self.schedule.applied or self.schedule.pending):
             result["schedule"] = {"applied": [{"step": s, "entry": e} for s, e in self.schedule.applied],
                                   "pending": [str(e) for e in self.schedule.pending]}
@@ -380,26 +363,8 @@ class Trainer:
             raise ConfigError(f"train.prefill_policy='scripted': the environment {env_class.__name__} has no "
                               f"scripted_action(speed_kmh) method; use train.prefill_policy=random or add one")
         if self.tcfg.async_env:
-            return self._start_worker(factory, "train-env")
+            return start_worker(factory, "train-env", self.tcfg.env_timeout, self.counters)
         return LocalEnv(factory)
-
-    def _start_worker(self, factory: EnvFactory, name: str) -> EnvWorker:
-        """A simulator worker, started. MetaDrive's engine rarely dies while it starts (seen once
-        in this project's hour-long runs: SIGSEGV, exit code -11, before the first reset), so a
-        failed start is counted in ``worker_restarts`` and tried once more; a second failure in a
-        row is the error."""
-        try:
-            return EnvWorker(factory, timeout=self.tcfg.env_timeout, name=name)
-        except WorkerError as exc:
-            self.counters["worker_restarts"] += 1
-            print(f"[dreamer-sac] {name} worker failed to start ({exc}); starting it again", flush=True)
-            return EnvWorker(factory, timeout=self.tcfg.env_timeout, name=name)
-
-    def _eval_env(self, scenarios: str = "test") -> EnvWorker:
-        """The evaluation worker of a scenario set, started once and kept (see _start_worker)."""
-        if scenarios not in self._eval_workers:
-            self._eval_workers[scenarios] = self._start_worker(self.make_env(scenarios), f"eval-{scenarios}-env")
-        return self._eval_workers[scenarios]
 
     def _restart_train_env(self, error: Exception):
         self.counters["worker_restarts"] += 1
@@ -414,65 +379,8 @@ class Trainer:
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, episodes: int, scenarios: str = "test", video_path: Optional[Path] = None) -> Dict[str, float]:
-        """Deterministic policy on ``episodes`` scenarios of the set, in a worker process (kept for
-        the next evaluation of the set). A worker that dies or hangs is restarted and the evaluation
-        repeated once (counted in the logs). The replacement starts as the first worker did, through
-        ``_start_worker`` (a failed start is tried once more)."""
-        def run(worker):
-            return evaluate_policy(self.agent, worker, episodes, SCENARIO_SETS[scenarios][1], video_path=video_path,
-                                   reward_parts=self.replay.reward_parts)
-
-        worker = self._eval_env(scenarios)
-        try:
-            stats = run(worker)
-        except WorkerError as exc:
-            self.counters["worker_restarts"] += 1
-            print(f"[dreamer-sac] evaluation worker failed ({exc}); restarting it and repeating the evaluation",
-                  flush=True)
-            self._eval_workers.pop(scenarios).close()
-            stats = run(self._eval_env(scenarios))
-        return summarize_episodes(stats)
-
-    # ------------------------------------------------------------------ model selection (train.val_every)
-    def _load_selection(self, resume: Optional[ResumeState]) -> Selection:
-        """A fresh selection, or on resume the run's own up to the resumed step (selection.py)."""
-        if resume is None or not self.files.selection.is_file():
-            return Selection()
-        import json
-
-        saved = Selection.from_dict(json.loads(self.files.selection.read_text()))
-        ckpt = latest_checkpoint(self.files.best) if self.files.best.is_dir() else None
-        saved_step = None if ckpt is None else int(load_checkpoint(ckpt, None, None, strict=False)["step"])
-        return saved.rewound(resume.step, saved_step)
-
-    def _validate(self) -> None:
-        """The current policy on ``val_episodes`` scenarios of the ``val`` set; a new best is saved
-        as RUN/best/ (weights and extra state, no optimiser: it is for evaluation, not resuming)."""
-        step, tcfg = self.counters["step"], self.tcfg
-        if self.selection.validated(step):
-            return
-        metrics = self.evaluate(tcfg.val_episodes, scenarios="val")
-        self.logger.log(step, metrics, "val")
-        if self.selection.add(step, metrics):
-            save_checkpoint(self.files.best, step, {"agent": self.agent}, None, self.agent.extra_state(),
-                            {"counters": self._counters_now(), "config": self.config, "val": metrics}, keep=1,
-                            include_rng=False)
-        atomic_write_json(self.files.selection, json_safe(self.selection.to_dict("val", tcfg.val_episodes)))
-
-    def _evaluate_best(self, final: Dict[str, float], episodes: int) -> Dict[str, float]:
-        """The test evaluation of the best validated policy: the final one's when it is the best,
-        else the best's weights are loaded (after the final checkpoint, so nothing is lost)."""
-        best_step = self.selection.best_step
-        if best_step is None or episodes <= 0:
-            return {}
-        if best_step == self.counters["step"]:
-            return dict(final)
-        loaded = load_checkpoint(latest_checkpoint(self.files.best), {"agent": self.agent}, None, strict=False)
-        self.agent.load_extra_state(loaded["extra_tensors"])
-        best = self.evaluate(episodes)
-        self.logger.log(self.counters["step"], {"best_step": best_step, **{f"best/{k}": v for k, v in best.items()}},
-                        "eval")
-        return best
+        """The deterministic policy on ``episodes`` scenarios of the set (callbacks.Evaluator)."""
+        return self.evaluator.evaluate(self.agent, episodes, scenarios, video_path)
 
     # ------------------------------------------------------------------ learning
     def _learn(self, step: int, acc: _MeanAccumulator) -> float:
@@ -512,9 +420,7 @@ class Trainer:
         return metrics
 
     def close(self) -> None:
-        for worker in self._eval_workers.values():
-            worker.close()
-        self._eval_workers = {}
+        self.evaluator.close()
         if self._train_env is not None:
             self._train_env.close()
             self._train_env = None

@@ -186,15 +186,22 @@ def _fingerprint(env) -> tuple:
 
 def test_scenario_sets_are_disjoint(driving_env):
     assert SCENARIO_SETS["train"][1] == 10 and SCENARIO_SETS["test"][1] == 50 and SCENARIO_SETS["long"][1] == 50
+    assert SCENARIO_SETS["val"][1] == 20
     seeds = {name: set(range(start, start + n)) for name, (start, n) in SCENARIO_SETS.items()}
-    assert not (seeds["train"] & seeds["test"]) and not (seeds["train"] & seeds["long"]) and not (seeds["test"] & seeds["long"])
+    names = sorted(seeds)
+    for i, a in enumerate(names):  # every pair, val included: the val maps choose, the others train or score
+        for b in names[i + 1:]:
+            assert not (seeds[a] & seeds[b]), f"map seeds of {a} and {b} overlap"
     prints = {}
-    for name in ("train", "test"):
+    for name in ("train", "test", "val"):
         env = driving_env(scenarios=name)
         prints[name] = {_fingerprint(env.reset(options={"scenario": i}) and env) for i in range(SCENARIO_SETS[name][1])}
     assert len(prints["train"]) == 10, "the 10 training maps should all differ"
     assert len(prints["test"]) == 50, "the 50 test maps should all differ"
+    assert len(prints["val"]) == 20, "the 20 val maps should all differ"
     assert not (prints["train"] & prints["test"])
+    assert not (prints["val"] & prints["train"]) and not (prints["val"] & prints["test"]), \
+        "a val map is also a train or test map: selection would see the maps it must not"
     env = driving_env(scenarios="long")
     lengths = []
     for i in range(5):
@@ -202,6 +209,8 @@ def test_scenario_sets_are_disjoint(driving_env):
         lengths.append(info["route_length"])
     # the long road is ~3x the CC route (CC mean 366 m on train seeds; see docs/environment.md)
     assert 2.4 < np.mean(lengths) / 366.0 < 3.6
+    # and is another road than every val map (their routes are CC's length)
+    assert min(lengths) > 2.0 * 366.0
 
 
 def test_reset_seed_picks_reproducible_scenarios(driving_env):

@@ -135,13 +135,14 @@ def train(config: "Config", run_dir, minutes: Optional[float] = None, progress: 
 
 def evaluate(run: Union[LoadedRun, str, Any], scenarios: str = "test", episodes: Optional[int] = None,
              seeds: Optional[str] = None, map: Optional[str] = None, traffic_density: Optional[float] = None,
-             env_overrides: Sequence[str] = (), video_path=None) -> Dict[str, Any]:
+             env_overrides: Sequence[str] = (), video_path=None, workers: Optional[int] = None) -> Dict[str, Any]:
     """Deterministic-policy evaluation in a simulator worker process, as ``dreamer-sac eval``.
 
     ``run``: a :class:`LoadedRun` or a run/checkpoint path. ``scenarios`` picks the base set;
     ``seeds`` (``"5000-5049"``), ``map`` (block sequence), ``traffic_density`` and
     ``env_overrides`` (``["env.horizon=200", "env.metadrive.accident_prob=0.5"]``) change the task,
-    all checked before the simulator starts. ``episodes`` defaults to one per scenario.
+    all checked before the simulator starts. ``episodes`` defaults to one per scenario; ``workers``
+    simulator processes drive them side by side (default: the run's ``train.eval_workers``).
     Returns {"task": what was evaluated, "summary": the paper's metrics, "episodes": per episode
     incl. end state, route completion and last speed, "seconds"}.
     """
@@ -152,7 +153,8 @@ def evaluate(run: Union[LoadedRun, str, Any], scenarios: str = "test", episodes:
         run = load(run)
     task = make_eval_task(run.config.env, scenarios, seeds=seeds, map=map, traffic_density=traffic_density,
                           sets=env_overrides)
-    return _evaluate(run.agent, task, episodes, video_path=video_path, timeout=run.config.train.env_timeout)
+    return _evaluate(run.agent, task, episodes, video_path=video_path, timeout=run.config.train.env_timeout,
+                     workers=run.config.train.eval_workers if workers is None else workers)
 
 
 def imagine(agent_or_world_model: Any, context: Mapping[str, Any], actions, sample: bool = False) -> "Imagination":

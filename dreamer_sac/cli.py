@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "else its newest checkpoint (files named as without the flag; the JSON's checkpoint_kind says "
                         "which); `dreamer-sac experiment` evaluates this way")
     p.add_argument("--out", default=None, help="where to write eval JSON/markdown (default: the run directory)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="simulator worker processes driving the episodes side by side (default: the run's "
+                        "train.eval_workers); the deterministic policy's results are those of one worker")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads for acting (default: the run's train.threads rule; give 1 when several "
                         "evaluations share the cores)")

@@ -67,6 +67,10 @@ class Config:
                 raise
             except (ValueError, TypeError) as exc:  # blocks raise ValueError naming their field
                 raise ConfigError(f"{f.name}: {exc}") from None
+        for f in config_fields(self):  # checks that relate a block to others (e.g. a signal to its heads)
+            check = getattr(getattr(self, f.name), "validate_in", None)
+            if check is not None:
+                check(self)
         from dreamer_sac.training.schedule import check_schedule
 
         check_schedule(self, registry.get(self.algo).live_keys)

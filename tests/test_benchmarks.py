@@ -317,3 +317,18 @@ def test_acting_times_a_few_metadrive_steps(tmp_path):
                     "--out", str(out)], cwd=ROOT, check=True, capture_output=True, text=True, timeout=600)
     d = json.loads(out.read_text())
     assert [r["image_size"] for r in d["results"]] == [48] and "cpu" in d["results"][0]["agents"]
+
+
+def test_eval_workers_times_one_and_two_workers_on_the_same_episodes(tmp_path):
+    """benchmarks/eval_workers.py on the simulator-free task: both sides drive the same episodes."""
+    sys.path.insert(0, str(BENCH))
+    try:
+        import eval_workers
+    finally:
+        sys.path.remove(str(BENCH))
+
+    out = tmp_path / "ew.json"
+    res = eval_workers.main(["--preset", "debug", "--set", "env.kind=fake", "--set", "env.horizon=20", "--episodes", "3",
+                             "--rounds", "1", "--out", str(out)])
+    assert res["identical_episodes"] and set(res["median_s"]) == {"1", "2"} and res["env_steps"] > 0
+    assert json.loads(out.read_text())["speedup"] == res["speedup"]

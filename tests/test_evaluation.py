@@ -2,8 +2,11 @@
 
 import math
 
+import torch
+
 import pytest
 
+from dreamer_sac.config import ConfigError
 from dreamer_sac.training.evaluation import EpisodeStats, markdown_table, summarize_episodes, topdown_to_rgb
 
 
@@ -123,3 +126,89 @@ def test_the_eval_record_names_the_road_driven_in_one_place():
     assert plain["map"] == plain["env"]["map"] == env.map
     long = make_eval_task(env, "long").describe()
     assert long["map"] == long["env"]["map"] == env.long_map != env.map
+
+
+def _trained_looking_agent():
+    """A debug Dreamer-SAC agent with random weights: deterministic, with a recurrent state."""
+    import dreamer_sac
+
+    cfg = dreamer_sac.make_config("dreamer-sac", "debug", ["env.kind=fake", "env.horizon=25"], device="cpu")
+    torch.manual_seed(3)
+    return cfg, dreamer_sac.build_agent(cfg)
+
+
+def test_several_workers_drive_exactly_the_episodes_one_worker_drives():
+    """Episodes handed to the next free env, the policy acting for each at batch 1: per-episode
+    results (and their order) are bitwise those of one env; uneven episode lengths included."""
+    from dreamer_sac.envs.fake import FakeDrivingEnv
+    from dreamer_sac.envs.workers import LocalEnv
+    from dreamer_sac.training.evaluation import evaluate_policy
+
+    cfg, agent = _trained_looking_agent()
+    make = lambda: FakeDrivingEnv(cfg.env, "test")  # noqa: E731
+    one = evaluate_policy(agent, LocalEnv(make), 7, 50, scenario_offset=3)
+    three = evaluate_policy(agent, [LocalEnv(make) for _ in range(3)], 7, 50, scenario_offset=3)
+    assert one == three
+    assert [e["scenario"] for e in one] == [float(i) for i in range(3, 10)]
+    assert len({e["length"] for e in one}) > 1, "the check needs episodes of different lengths"
+    # more envs than episodes: the extra ones stay idle
+    assert evaluate_policy(agent, [LocalEnv(make) for _ in range(4)], 2, 50) == evaluate_policy(agent, LocalEnv(make), 2, 50)
+
+
+def test_evaluate_starts_no_more_workers_than_episodes_and_records_them():
+    from dreamer_sac.training.evaluation import evaluate, make_eval_task
+
+    cfg, agent = _trained_looking_agent()
+    task = make_eval_task(cfg.env, "test")
+    res = evaluate(agent, task, 3, workers=2)
+    assert res["workers"] == 2 and len(res["episodes"]) == 3
+    assert evaluate(agent, task, 1, workers=2)["workers"] == 1
+    assert res["episodes"] == evaluate(agent, task, 3, workers=1)["episodes"]
+    with pytest.raises(ConfigError, match="--workers 0"):
+        evaluate(agent, task, 3, workers=0)
+
+
+@pytest.mark.simulator
+def test_two_metadrive_workers_give_one_workers_episodes():
+    """On MetaDrive too: a reset with a scenario index is the same episode in any worker, whatever it
+    drove before, so two workers side by side reproduce one worker's evaluation exactly."""
+    import dreamer_sac
+    from dreamer_sac.training.evaluation import evaluate, make_eval_task
+
+    cfg = dreamer_sac.make_config("dreamer-sac", "debug", ["env.horizon=30"], device="cpu")
+    torch.manual_seed(4)
+    agent = dreamer_sac.build_agent(cfg)
+    task = make_eval_task(cfg.env, "val")
+    one = evaluate(agent, task, 4, workers=1)
+    two = evaluate(agent, task, 4, workers=2)
+    assert two["workers"] == 2 and one["episodes"] == two["episodes"]
+
+
+@pytest.mark.parametrize("algo", ["dreamer-sac", "sac"])
+def test_acting_at_batch_one_gives_the_same_bits_on_one_and_two_threads(algo):
+    """evaluate_policy acts on one thread when several simulators run; that keeps the run's results
+    only because a batch-1 action does not depend on the thread count (at the cpu preset's sizes)."""
+    import numpy as np
+
+    import dreamer_sac
+
+    cfg = dreamer_sac.make_config(algo, "cpu", [], device="cpu")
+    torch.manual_seed(0)
+    agent = dreamer_sac.build_agent(cfg)
+    threads = torch.get_num_threads()
+    actions = {}
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            rng = np.random.default_rng(0)
+            state, prev, out = agent.initial_state(1), np.zeros((1, 2), np.float32), []
+            for t in range(12):
+                obs = {"image": rng.integers(0, 255, (1,) + cfg.env.image_shape, dtype=np.uint8),
+                       "vector": rng.standard_normal((1, cfg.env.vector_dim)).astype(np.float32)}
+                action, state = agent.act(obs, prev, np.array([t == 0]), state, explore=False)
+                prev = action.astype(np.float32)
+                out.append(action)
+            actions[n] = np.concatenate(out)
+    finally:
+        torch.set_num_threads(threads)
+    assert np.array_equal(actions[1], actions[2])

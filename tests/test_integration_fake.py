@@ -106,3 +106,21 @@ def test_the_api_and_the_cli_start_a_run_the_same_way(tmp_path):
     cli_info, api_info = (json.loads((out / "run_info.json").read_text()) for out in runs)
     assert set(cli_info) == set(api_info) >= {"precision", "device", "torch", "machine", "resumed"}
     assert cli_info["precision"] == api_info["precision"] == "fp32" and api_info["resumed"] is False
+
+
+def test_validation_on_two_simulator_workers_is_validation_on_one(tmp_path):
+    """train.eval_workers only changes wall time: the validations (3 episodes, 2 workers) and the
+    final evaluation give the metrics one worker gives, so the same policy is selected."""
+    extra = ["train.val_every=16", "train.val_from=16", "train.val_episodes=3", "train.final_eval_episodes=3"]
+    for workers in (1, 2):
+        argv = ["train", "--algo", "dreamer-sac", "--preset", "debug", "--out", str(tmp_path / f"w{workers}"),
+                "--no-progress"]
+        for s in SETS + extra + [f"train.eval_workers={workers}"]:
+            argv += ["--set", s]
+        assert cli_main(argv) == 0
+    one, two = (read_metrics(tmp_path / f"w{w}" / "metrics.jsonl") for w in (1, 2))
+    vals = [r for r in one if "val/return_mean" in r]
+    assert len(vals) >= 2 and vals[0]["val/episodes"] == 3
+    assert [_stable(r) for r in one] == [_stable(r) for r in two]
+    assert (json.loads((tmp_path / "w1" / "selection.json").read_text())
+            == json.loads((tmp_path / "w2" / "selection.json").read_text()))

@@ -133,6 +133,10 @@ class DreamerSACConfig:
             raise ConfigError("dreamer_sac.uncertainty='kl_head' needs world_model.kl_head=True")
         return self
 
+    def validate_in(self, cfg) -> None:
+        """Checks across blocks, called by ``Config.validate`` with the whole config."""
+        self.check_world_model(cfg.world_model)
+
     def validate(self) -> "DreamerSACConfig":
         check_fields(self)
         if self.rollout_horizon == 0 and not self.use_real:

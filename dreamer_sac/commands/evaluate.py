@@ -46,13 +46,14 @@ def main(args) -> int:
     # --selected names its files as the plain evaluation does: they hold what the run reports
     label = task.label + ("_stochastic" if stochastic else "") + ("_best" if from_best and not selected else "")
     video = out.eval_video(label) if args.video else None
+    workers = getattr(args, "workers", None) or cfg.train.eval_workers
     res = evaluate(agent, task, args.episodes, video_path=video, timeout=cfg.train.env_timeout,
-                   worker_name=f"eval-{label}", explore=stochastic)
+                   worker_name=f"eval-{label}", explore=stochastic, workers=workers)
     summary = res["summary"]
     result = {"path": str(path), "checkpoint_kind": checkpoint_kind, "algo": cfg.algo, "preset": cfg.preset,
               "seed": cfg.seed, "step": step,
               "scenarios": task.label, "policy": "stochastic" if stochastic else "deterministic", "task": res["task"],
-              "seconds": res["seconds"], "summary": summary, "episodes": res["episodes"]}
+              "seconds": res["seconds"], "workers": res["workers"], "summary": summary, "episodes": res["episodes"]}
     atomic_write_json(out.eval_json(label), json_safe(result))
     policy = ", sampled policy" if stochastic else ""
     md = markdown_table(summary, f"{cfg.algo} ({cfg.preset}, seed {cfg.seed}, step {step}{policy}) on `{task.label}`")

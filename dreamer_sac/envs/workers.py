@@ -12,7 +12,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import traceback
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Dict, Optional
 
 import numpy as np
 
@@ -153,6 +153,19 @@ class EnvWorker:
     def reset(self, seed: Optional[int] = None, options: Optional[dict] = None):
         return self._request("reset", {"seed": seed, "options": options})
 
+    @property
+    def connection(self):
+        """The pipe an answer arrives on (for ``multiprocessing.connection.wait`` over several workers)."""
+        return self._conn
+
+    def reset_async(self, seed: Optional[int] = None, options: Optional[dict] = None) -> None:
+        self._send("reset", {"seed": seed, "options": options})
+        self._pending = True
+
+    def reset_wait(self):
+        self._pending = False
+        return self._result("reset")
+
     def step(self, action):
         self.step_async(action)
         return self.step_wait()
@@ -201,9 +214,18 @@ class LocalEnv:
         self.observation_space = self.env.observation_space
         self.action_space = self.env.action_space
         self._action = None
+        self._reset = None
+        self.connection = None  # answers are computed when asked for: always ready
 
     def reset(self, seed: Optional[int] = None, options: Optional[dict] = None):
         return self.env.reset(seed=seed, options=options)
+
+    def reset_async(self, seed: Optional[int] = None, options: Optional[dict] = None) -> None:
+        self._reset = {"seed": seed, "options": options}
+
+    def reset_wait(self):
+        kwargs, self._reset = self._reset, None
+        return self.env.reset(**kwargs)
 
     def step(self, action):
         return self.env.step(action)
@@ -236,3 +258,18 @@ class EnvFactory:
 
     def __call__(self):
         return self.env_class(self.config, scenarios=self.scenarios)
+
+
+def first_ready(envs: Dict[int, Any], timeout: float) -> int:
+    """The key of an env in ``envs`` (each with a request outstanding) whose answer has arrived:
+    a local env at once, else the first worker to answer within ``timeout`` (else any of them, so
+    its own wait reports the hang)."""
+    from multiprocessing.connection import wait
+
+    conns = {}
+    for key, env in envs.items():
+        if getattr(env, "connection", None) is None:
+            return key
+        conns[env.connection] = key
+    ready = wait(list(conns), timeout)
+    return conns[ready[0]] if ready else next(iter(envs))

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Callable, Dict, Optional
+from typing import Any, Callable, Dict, List, Optional
 
 from dreamer_sac.envs.config import SCENARIO_SETS
 from dreamer_sac.envs.workers import EnvFactory, EnvWorker, WorkerError
@@ -53,40 +53,47 @@ def start_worker(factory: EnvFactory, name: str, timeout: float, counters: Dict[
 
 
 class Evaluator:
-    """Deterministic-policy evaluations in simulator worker processes, one worker per scenario set
-    started on first use and kept. A worker that dies or hangs is replaced (through
-    :func:`start_worker`) and the evaluation repeated once, counted in ``worker_restarts``."""
+    """Deterministic-policy evaluations in simulator worker processes: up to ``workers`` per
+    scenario set (no more than an evaluation's episodes), started on first use and kept; episodes
+    go to the next free worker (evaluation.evaluate_policy). A worker that dies or hangs is
+    replaced (through :func:`start_worker`) and the evaluation repeated once, counted in
+    ``worker_restarts``."""
 
     def __init__(self, make_env: Callable[[str], EnvFactory], timeout: float, counters: Dict[str, Any],
-                 reward_parts=None):
+                 reward_parts=None, workers: int = 1):
         self.make_env, self.timeout, self.counters, self.reward_parts = make_env, timeout, counters, reward_parts
-        self._workers: Dict[str, EnvWorker] = {}
+        self.workers = max(1, int(workers))
+        self._workers: Dict[str, List[EnvWorker]] = {}
 
-    def worker(self, scenarios: str) -> EnvWorker:
-        if scenarios not in self._workers:
-            self._workers[scenarios] = start_worker(self.make_env(scenarios), f"eval-{scenarios}-env", self.timeout,
-                                                    self.counters)
-        return self._workers[scenarios]
+    def worker_pool(self, scenarios: str, episodes: int) -> List[EnvWorker]:
+        pool = self._workers.setdefault(scenarios, [])
+        while len(pool) < min(self.workers, episodes):
+            k = len(pool)
+            pool.append(start_worker(self.make_env(scenarios), f"eval-{scenarios}-env" + (f"-{k}" if k else ""),
+                                     self.timeout, self.counters))
+        return pool[:min(self.workers, episodes)]
 
     def evaluate(self, agent, episodes: int, scenarios: str = "test", video_path: Optional[Path] = None
                  ) -> Dict[str, float]:
-        def run(worker):
-            return evaluate_policy(agent, worker, episodes, SCENARIO_SETS[scenarios][1], video_path=video_path,
+        def run(pool):
+            return evaluate_policy(agent, pool, episodes, SCENARIO_SETS[scenarios][1], video_path=video_path,
                                    reward_parts=self.reward_parts)
 
         try:
-            stats = run(self.worker(scenarios))
+            stats = run(self.worker_pool(scenarios, episodes))
         except WorkerError as exc:
             self.counters["worker_restarts"] += 1
             print(f"[dreamer-sac] evaluation worker failed ({exc}); restarting it and repeating the evaluation",
                   flush=True)
-            self._workers.pop(scenarios).close()
-            stats = run(self.worker(scenarios))
+            for worker in self._workers.pop(scenarios):
+                worker.close()
+            stats = run(self.worker_pool(scenarios, episodes))
         return summarize_episodes(stats)
 
     def close(self) -> None:
-        for worker in self._workers.values():
-            worker.close()
+        for pool in self._workers.values():
+            for worker in pool:
+                worker.close()
         self._workers = {}
 
 

@@ -45,6 +45,7 @@ class TrainConfig:
     final_eval_episodes: Optional[int] = field(default=None, metadata={"range": ">= 0", "help": "Episodes of the final evaluation (None = eval_episodes, 0 = none)."})
     val_every: int = field(default=0, metadata={"range": ">= 0", "help": "Env steps between validations of the current policy on the `val` scenarios (map seeds 500-519: neither training nor test); the one with the best mean return is kept as RUN/best/ and evaluated on the test scenarios at the end (best_eval in train_summary.json). 0 = off: the final policy only, as the paper reports (docs/training.md, Model selection)."})
     val_episodes: int = field(default=20, metadata={"range": ">= 1", "help": "Episodes per validation (train.val_every), one per val scenario."})
+    eval_workers: int = field(default=2, metadata={"range": ">= 1", "help": "Simulator worker processes per evaluation and validation (never more than its episodes): the episodes go to the next free worker and the policy acts for each at batch 1, so the deterministic policy's results equal one worker's, in less wall time where the simulator dominates (docs/infrastructure.md)."})
     val_from: int = field(default=0, metadata={"range": ">= 0", "help": "First env step at which train.val_every validates; earlier policies are no candidates."})
     checkpoint_every: int = field(default=5_000, metadata={"range": ">= 0", "help": "Env steps between checkpoints (0 = only at the end)."})
     keep_checkpoints: int = field(default=2, metadata={"range": ">= 1", "help": "Checkpoints kept on disk (oldest deleted)."})

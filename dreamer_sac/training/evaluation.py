@@ -151,33 +151,131 @@ def write_video(frames: List[np.ndarray], path: Path, fps: int = 10, scale: int 
     return path
 
 
+class _Deferred:
+    """An env with only ``reset``/``step`` seen through the async API (each call runs when its answer is asked for)."""
+
+    connection = None
+
+    def __init__(self, env):
+        self.env, self.action_space, self._call = env, env.action_space, None
+
+    def reset_async(self, **kwargs) -> None:
+        self._call = (self.env.reset, kwargs)
+
+    def step_async(self, action) -> None:
+        self._call = (self.env.step, {"action": action})
+
+    def reset_wait(self):
+        fn, kwargs = self._call
+        return fn(**kwargs)
+
+    step_wait = reset_wait
+
+
+@dataclass
+class _Drive:
+    """One evaluation episode in progress on one env: its index, the policy's recurrent state."""
+
+    index: int
+    obs: Dict[str, np.ndarray]
+    state: Any
+    prev: np.ndarray
+    stats: EpisodeStats
+    frames: Optional[List[np.ndarray]]
+    first: bool = True
+
+
 def evaluate_policy(agent, env, episodes: int, num_scenarios: int, scenario_offset: int = 0,
                     video_path: Optional[Path] = None,
                     reward_parts: Sequence = DEFAULT_REWARD_NAMES, explore: bool = False) -> List[Dict[str, float]]:
     """Run ``episodes`` episodes with the deterministic policy (``explore=True``: the exploring,
     sampled one, for analysis); episode i uses scenario ``(offset + i) mod num_scenarios`` of the
     env's set, so results are reproducible. Each episode sums every reward part the environment
-    declares (``reward_parts``)."""
-    results = []
-    action_dim = env.action_space.shape[0]
-    for i in range(episodes):
-        obs, info = env.reset(options={"scenario": (scenario_offset + i) % num_scenarios})
-        state, prev, first = agent.initial_state(1), np.zeros((1, action_dim), np.float32), True
-        stats = EpisodeStats(reward_names(reward_parts))
-        frames = [topdown_to_rgb(obs["image"])] if (video_path is not None and i == 0) else None
-        while True:
-            action, state = agent.act({k: v[None] for k, v in obs.items()}, prev, np.array([first]), state, explore=explore)
-            obs, reward, terminated, truncated, info = env.step(action[0])
-            stats.add(reward, info)
-            if frames is not None:
-                frames.append(topdown_to_rgb(obs["image"]))
-            prev, first = action.astype(np.float32), False
-            if terminated or truncated:
-                break
-        results.append({**stats.summary(), **stats.end_state()})
-        if frames is not None:
-            write_video(frames, video_path)
-    return results
+    declares (``reward_parts``); results are in episode order.
+
+    ``env`` may be a list of envs (simulator workers): episodes go to the next free one and the
+    policy acts for each at batch 1, so every episode computes exactly what it computes alone
+    (the deterministic policy's results equal one worker's). It acts for whichever simulator
+    answers first, while the others step or reset side by side. With ``explore`` the sampled
+    noise is drawn in another order than with one worker."""
+    import torch
+
+    envs = [e if hasattr(e, "reset_async") else _Deferred(e) for e in (env if isinstance(env, (list, tuple)) else [env])]
+    drives = _Drives(agent, envs, episodes, num_scenarios, scenario_offset, video_path, reward_names(reward_parts),
+                     explore)
+    # with several simulators the policy acts on one core and leaves the other to them; acting at
+    # batch 1 gives the same bits on 1 and on 2 threads (tests/test_evaluation.py)
+    threads = torch.get_num_threads()
+    if len(envs) > 1:
+        torch.set_num_threads(1)
+    try:
+        return drives.run()
+    finally:
+        torch.set_num_threads(threads)
+
+
+class _Drives:
+    """The episodes of one evaluation over its envs: each env resets, then acts and steps to the
+    episode's end, then takes the next episode; the loop serves whichever env answers first."""
+
+    def __init__(self, agent, envs, episodes, num_scenarios, offset, video_path, names, explore):
+        self.agent, self.envs, self.num_scenarios, self.offset = agent, envs, num_scenarios, offset
+        self.video_path, self.names, self.explore = video_path, names, explore
+        self.action_dim = envs[0].action_space.shape[0]
+        self.results: List[Optional[Dict[str, Any]]] = [None] * episodes
+        self.queue = iter(range(episodes))
+        self.waiting: Dict[int, Any] = {}  # env -> the env, while its reset or step is under way
+        self.resetting: Dict[int, int] = {}  # env -> the episode its reset starts
+        self.driving: Dict[int, _Drive] = {}
+        self.timeout = max(float(getattr(e, "timeout", 0.0) or 0.0) for e in envs) or None
+
+    def run(self) -> List[Dict[str, Any]]:
+        from dreamer_sac.envs.workers import first_ready
+
+        for w in range(min(len(self.envs), len(self.results))):
+            self._reset(w)
+        while self.waiting:
+            w = first_ready(self.waiting, self.timeout)
+            del self.waiting[w]
+            if w in self.resetting:
+                i = self.resetting.pop(w)
+                obs, _info = self.envs[w].reset_wait()
+                frames = [topdown_to_rgb(obs["image"])] if (self.video_path is not None and i == 0) else None
+                self.driving[w] = _Drive(i, obs, self.agent.initial_state(1), np.zeros((1, self.action_dim), np.float32),
+                                         EpisodeStats(self.names), frames)
+                self._act(w)
+            else:
+                self._stepped(w)
+        return self.results  # type: ignore[return-value]
+
+    def _reset(self, w: int) -> None:
+        i = next(self.queue, None)
+        if i is not None:
+            self.envs[w].reset_async(options={"scenario": (self.offset + i) % self.num_scenarios})
+            self.resetting[w], self.waiting[w] = i, self.envs[w]
+
+    def _act(self, w: int) -> None:
+        d = self.driving[w]
+        action, d.state = self.agent.act({k: v[None] for k, v in d.obs.items()}, d.prev, np.array([d.first]), d.state,
+                                         explore=self.explore)
+        self.envs[w].step_async(action[0])
+        d.prev, d.first = action.astype(np.float32), False
+        self.waiting[w] = self.envs[w]
+
+    def _stepped(self, w: int) -> None:
+        d = self.driving[w]
+        d.obs, reward, terminated, truncated, info = self.envs[w].step_wait()
+        d.stats.add(reward, info)
+        if d.frames is not None:
+            d.frames.append(topdown_to_rgb(d.obs["image"]))
+        if not (terminated or truncated):
+            self._act(w)
+            return
+        self.results[d.index] = {**d.stats.summary(), **d.stats.end_state()}
+        if d.frames is not None:
+            write_video(d.frames, self.video_path)
+        del self.driving[w]
+        self._reset(w)
 
 
 def markdown_table(summary: Dict[str, float], title: str) -> str:
@@ -298,21 +396,28 @@ def make_eval_task(env: EnvConfig, scenarios: str = "test", seeds: Optional[str]
 
 
 def evaluate(agent, task: EvalTask, episodes: Optional[int] = None, video_path: Optional[Path] = None,
-             timeout: float = 120.0, worker_name: str = "eval", explore: bool = False) -> Dict[str, Any]:
+             timeout: float = 120.0, worker_name: str = "eval", explore: bool = False, workers: int = 1
+             ) -> Dict[str, Any]:
     """Evaluate ``agent`` (deterministic policy; ``explore=True``: its exploring policy) on ``task``
-    in a simulator worker process.
-    ``episodes`` defaults to one per scenario. Returns {"task", "summary", "episodes", "seconds"}."""
+    in ``workers`` simulator worker processes (no more than episodes; see :func:`evaluate_policy`).
+    ``episodes`` defaults to one per scenario. Returns {"task", "summary", "episodes", "seconds", "workers"}."""
     from dreamer_sac.envs.workers import EnvFactory, EnvWorker
 
     n = task.scenarios.num_scenarios if episodes is None else int(episodes)
     if n < 1:
         raise ConfigError(f"--episodes {n}: must be at least 1")
+    if workers < 1:
+        raise ConfigError(f"--workers {workers}: must be at least 1")
     t0 = time.perf_counter()
-    worker = EnvWorker(EnvFactory(task.env, task.scenarios), timeout=timeout, name=worker_name)
+    started: List[Any] = []
     try:
-        eps = evaluate_policy(agent, worker, n, task.scenarios.num_scenarios, video_path=video_path,
+        for k in range(min(workers, n)):
+            started.append(EnvWorker(EnvFactory(task.env, task.scenarios), timeout=timeout,
+                                     name=worker_name if k == 0 else f"{worker_name}-{k}"))
+        eps = evaluate_policy(agent, started, n, task.scenarios.num_scenarios, video_path=video_path,
                               reward_parts=task.env.reward_parts, explore=explore)
     finally:
-        worker.close()
+        for worker in started:
+            worker.close()
     return {"task": task.describe(), "summary": summarize_episodes(eps), "episodes": eps,
-            "seconds": time.perf_counter() - t0}
+            "seconds": time.perf_counter() - t0, "workers": len(started)}

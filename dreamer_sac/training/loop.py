@@ -158,7 +158,7 @@ class Trainer:
             self._close_open_episode()
         # on-policy agents learn from their own actions only: no random prefill for them
         self.prefill = 0 if agent.on_policy else tcfg.prefill
-        self.evaluator = Evaluator(make_env, tcfg.env_timeout, self.counters, replay.reward_parts)
+        self.evaluator = Evaluator(make_env, tcfg.env_timeout, self.counters, replay.reward_parts, tcfg.eval_workers)
         self.selection = ModelSelection.restored(tcfg, self.files, None if resume is None else resume.step)
         # after each env step, in this order (callbacks.py)
         self.callbacks = [PeriodicEvaluation(tcfg.eval_every, tcfg.eval_episodes, tcfg.total_steps), self.selection,

@@ -113,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("experiment", help="run one of the paper's experiment grids")
     p.add_argument("name", choices=list(EXPERIMENTS))
     p.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
-    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--seeds", default="3", help="a count (3: seeds 0-2), a range (10-12) or a list (10,11,12)")
     p.add_argument("--out", required=True)
     p.add_argument("--backend", default="local", choices=["local", "ray"])
     p.add_argument("--address", default=None, help="Ray cluster address (with --backend ray)")

@@ -55,8 +55,9 @@ def fake_cli(argv, log_path, interrupt=(), fail_eval=()):
         run, scenarios = Path(argv[argv.index("eval") + 1]), _flag(argv, "--scenarios")
         if f"{run.parent.name}/{run.name}" in fail_eval:
             return CommandResult(1, "dreamer-sac: config error: boom", 0.01)
-        (run / f"eval_{scenarios}.json").write_text(json.dumps(
-            {"scenarios": scenarios, "summary": {"return_mean": 3.0, "episodes": float(_flag(argv, "--episodes"))}}))
+        label = scenarios + ("_best" if "--best" in argv else "")
+        (run / f"eval_{label}.json").write_text(json.dumps(
+            {"scenarios": label, "summary": {"return_mean": 3.0, "episodes": float(_flag(argv, "--episodes"))}}))
         return CommandResult(0, "", 0.01)
     raise AssertionError(f"unexpected command {argv}")
 
@@ -88,7 +89,7 @@ def opts(**kw):
 # ----------------------------------------------------------------------------- definitions
 def test_grids_are_the_papers_cells():
     assert [c.algo for c in GRIDS["compare"].cells] == ["dreamer-sac", "dreamerv3", "sac", "ppo"]
-    assert GRIDS["compare"].eval_sets == ("long", "test")
+    assert GRIDS["compare"].eval_sets == ("test", "long", "fresh")
     assert [c.overrides["dreamer_sac.horizon"] for c in GRIDS["horizon"].cells] == [0, 1, 3, 5, 10, 15, 20]
     assert [c.name for c in GRIDS["ablation"].cells] == [f"A{i}" for i in range(1, 9)]
     # every ablation cell resolves to exactly the configuration of its Table 3 row
@@ -100,6 +101,37 @@ def test_grids_are_the_papers_cells():
         assert got == (row["horizon"], row["use_real"], row["td_target"], tuple(row["grad_heads"]), row["latent"]), cell.name
     a1 = {c.name: c for c in GRIDS["ablation"].cells}["A1"].overrides
     assert a1 == {"dreamer_sac.horizon": 1, "dreamer_sac.use_real": False, "dreamer_sac.td_target": "1step"}
+
+
+def test_seeds_are_a_count_a_range_or_a_list():
+    assert grid.parse_seeds(3) == [0, 1, 2] and grid.parse_seeds("3") == [0, 1, 2]
+    assert grid.parse_seeds("10-12") == [10, 11, 12] and grid.parse_seeds("10,11,12") == [10, 11, 12]
+    for bad in ("0", "x", "12-10", "1,1", "-3"):
+        with pytest.raises(ConfigError, match="--seeds"):
+            grid.parse_seeds(bad)
+
+
+def test_every_cell_of_the_compare_grid_drives_one_task_and_both_policies_are_evaluated(tmp_path):
+    """The protocol of the reproduction: the same observation, starts and world model for every
+    algorithm (Dreamer-SAC's cpu task), fresh seeds, and with model selection the final and the
+    selected policy on test, long and the fresh maps."""
+    _cells, tasks, episodes = grid.plan(GRIDS["compare"], tmp_path, GridOptions(preset="cpu", seeds="10-12"))
+    assert sorted({t.seed for t in tasks}) == [10, 11, 12] and len(tasks) == 12
+    for task in tasks:
+        name, train = task.commands[0]
+        assert name == "train"
+        sets = [train[i + 1] for i, a in enumerate(train) if a == "--set"]
+        assert {"env.image_size=48", "env.random_start=0.25", "world_model.lr=0.0003"} <= set(sets)
+        cfg = resolve(train[train.index("--algo") + 1], "cpu", sets)
+        assert cfg.env.image_size == 48 and cfg.env.random_start == 0.25 and cfg.world_model.lr == 3e-4
+        assert cfg.train.val_every > 0
+        labels = [name[len("eval_"):] for name, _ in task.commands[1:]]
+        assert labels == ["test", "test_best", "long", "long_best", "fresh", "fresh_best"]
+        assert all(("--best" in cmd) == name.endswith("_best") for name, cmd in task.commands[1:])
+    assert set(episodes.values()) == {50}
+    from dreamer_sac.envs.config import SCENARIO_SETS
+
+    assert SCENARIO_SETS["fresh"] == (3000, 50)
 
 
 def test_bad_cell_or_set_is_reported_before_any_work(tmp_path):
@@ -127,8 +159,10 @@ def test_grid_runs_skips_finished_and_resumes_the_interrupted_run(tmp_path):
     sets = [h5[i + 1] for i, a in enumerate(h5) if a == "--set"]
     # the trainer skips its own final test evaluation: the grid's `eval` is the one that counts
     assert sets == ["train.final_eval_episodes=0", "train.total_steps=60", "dreamer_sac.horizon=5"]
-    # the interrupted run got no evaluation; the others one (video on seed 0 only), 1 episode (debug preset)
-    assert first.runs("eval") == ["H0/seed0", "H0/seed1", "H5/seed0"]
+    # the interrupted run got no evaluation; the others one per set, test and fresh (video on seed 0's
+    # first only), 1 episode (debug preset); no selection in debug, so no _best evaluations
+    assert first.runs("eval") == ["H0/seed0", "H0/seed0", "H0/seed1", "H0/seed1", "H5/seed0", "H5/seed0"]
+    assert sorted({c[c.index("--scenarios") + 1] for c in first.calls if "eval" in c}) == ["fresh", "test"]
     evals = [c for c in first.calls if "eval" in c]
     assert all(c[c.index("--episodes") + 1] == "1" for c in evals)
     assert sorted(Path(c[c.index("eval") + 1]).name for c in evals if "--video" in c) == ["seed0", "seed0"]
@@ -137,7 +171,7 @@ def test_grid_runs_skips_finished_and_resumes_the_interrupted_run(tmp_path):
 
     second = Recorder()
     data = run_grid("horizon", tmp_path, opts(sets=["train.total_steps=60"]), runner=second)
-    assert second.runs("train") == ["H5/seed1"] and second.runs("eval") == ["H5/seed1"]
+    assert second.runs("train") == ["H5/seed1"] and second.runs("eval") == ["H5/seed1", "H5/seed1"]
     resumed = next(c for c in second.calls if "train" in c)
     assert resumed[resumed.index("--resume") + 1] == str((tmp_path / "H5" / "seed1").resolve())
     assert "--set" not in resumed and "--overwrite" not in resumed  # --resume keeps the saved config
@@ -159,7 +193,7 @@ def test_missing_evaluation_only_reruns_the_evaluation_and_failures_do_not_stop_
     assert data["runs"]["H5/seed0"]["status"] == "done"  # the grid went on
     second = Recorder()
     data = run_grid("horizon", tmp_path, opts(seeds=1), runner=second)
-    assert second.runs("train") == [] and second.runs("eval") == ["H0/seed0"]
+    assert second.runs("train") == [] and second.runs("eval") == ["H0/seed0", "H0/seed0"]
     assert data["runs"]["H0/seed0"]["action"] == "eval" and data["runs"]["H0/seed0"]["status"] == "done"
 
 
@@ -194,7 +228,10 @@ def test_main_reads_the_cell_subset_from_the_environment(tmp_path, monkeypatch):
     _cells, tasks, episodes = grid.plan(GRIDS["horizon"], tmp_path, GridOptions(
         preset="cpu", seeds=1, cells=["H0"], sets=["train.final_eval_episodes=7"]))
     train = tasks[0].commands[0][1]
-    assert [train[i + 1] for i, a in enumerate(train) if a == "--set"] == ["train.final_eval_episodes=7", "dreamer_sac.horizon=0"]
+    # every cell drives Dreamer-SAC's cpu task (its env and world_model blocks), before --set
+    assert [train[i + 1] for i, a in enumerate(train) if a == "--set"] == [
+        "env.random_start=0.25", "env.image_size=48", "world_model.lr=0.0003", "train.final_eval_episodes=7",
+        "dreamer_sac.horizon=0"]
     assert episodes == {"H0": 7}
     assert grid.plan(GRIDS["horizon"], tmp_path, GridOptions(preset="cpu", seeds=1, cells=["H0"]))[2] == {"H0": 50}
 

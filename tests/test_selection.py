@@ -194,3 +194,39 @@ def test_killed_run_resumes_its_selection_without_repeating_a_validation(tmp_pat
     best = max(resumed["history"], key=lambda e: (e["return_mean"], -e["step"]))
     assert resumed["best_step"] == best["step"]
     assert load_checkpoint(latest_checkpoint(out / "best"), None, None, strict=False)["step"] == best["step"]
+
+
+def test_eval_best_reuses_the_final_evaluation_when_the_final_policy_is_the_best(tmp_path, monkeypatch):
+    """A grid evaluates the final and the selected policy; when the last validation won, both are
+    one set of weights, so `eval --best` takes the newest checkpoint's evaluation of the same task
+    (named in same_as) instead of driving it again; on another task or episode count it drives."""
+    scripted = {24: 1.0, 36: 2.0, 48: 3.0}  # the final policy validates best
+
+    def evaluate(original):
+        def run(self, episodes, scenarios="test", video_path=None):
+            metrics = original(self, episodes, scenarios, video_path)
+            if scenarios == "val":
+                metrics["return_mean"] = scripted[self.counters["step"]]
+            return metrics
+        return run
+
+    out = tmp_path / "run"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(loop.Trainer, "evaluate", evaluate(loop.Trainer.evaluate))
+        assert _train(out) == 0
+    assert json.loads((out / "selection.json").read_text())["best_step"] == STEPS
+    assert cli_main(["eval", str(out), "--episodes", "2"]) == 0
+    final = json.loads((out / "eval_test.json").read_text())
+    import dreamer_sac.commands.evaluate as ev
+
+    def no_driving(*a, **k):
+        raise AssertionError("the best policy was driven again")
+
+    monkeypatch.setattr(ev, "evaluate", no_driving)
+    assert cli_main(["eval", str(out), "--best", "--episodes", "2"]) == 0
+    best = json.loads((out / "eval_test_best.json").read_text())
+    assert best["same_as"] == "eval_test.json" and best["checkpoint_kind"] == "best"
+    assert best["summary"] == final["summary"] and best["episodes"] == final["episodes"] and best["step"] == STEPS
+    monkeypatch.undo()
+    assert cli_main(["eval", str(out), "--best", "--episodes", "1"]) == 0  # another count: driven
+    assert "same_as" not in json.loads((out / "eval_test_best.json").read_text())

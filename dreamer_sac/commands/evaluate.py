@@ -47,13 +47,16 @@ def main(args) -> int:
     label = task.label + ("_stochastic" if stochastic else "") + ("_best" if from_best and not selected else "")
     video = out.eval_video(label) if args.video else None
     workers = getattr(args, "workers", None) or cfg.train.eval_workers
-    res = evaluate(agent, task, args.episodes, video_path=video, timeout=cfg.train.env_timeout,
-                   worker_name=f"eval-{label}", explore=stochastic, workers=workers)
+    same = _same_policy_evaluated(out, task, label, step, args.episodes) if (from_best and not stochastic
+                                                                             and not args.video) else None
+    res = same or evaluate(agent, task, args.episodes, video_path=video, timeout=cfg.train.env_timeout,
+                           worker_name=f"eval-{label}", explore=stochastic, workers=workers)
     summary = res["summary"]
     result = {"path": str(path), "checkpoint_kind": checkpoint_kind, "algo": cfg.algo, "preset": cfg.preset,
               "seed": cfg.seed, "step": step,
               "scenarios": task.label, "policy": "stochastic" if stochastic else "deterministic", "task": res["task"],
-              "seconds": res["seconds"], "workers": res["workers"], "summary": summary, "episodes": res["episodes"]}
+              "seconds": res["seconds"], "workers": res["workers"], "summary": summary,
+              **({"same_as": res["same_as"]} if "same_as" in res else {}), "episodes": res["episodes"]}
     atomic_write_json(out.eval_json(label), json_safe(result))
     policy = ", sampled policy" if stochastic else ""
     md = markdown_table(summary, f"{cfg.algo} ({cfg.preset}, seed {cfg.seed}, step {step}{policy}) on `{task.label}`")
@@ -62,3 +65,25 @@ def main(args) -> int:
     print(md)
     print(f"wrote {out.eval_json(label)}")
     return 0
+
+
+def _same_policy_evaluated(out: RunDir, task, label: str, step: int, episodes) -> "dict | None":
+    """``--best`` when the best policy is the final one (the last validation won): the newest
+    checkpoint's evaluation of the same task, if there is one, is this evaluation (the weights are
+    the same), so it is reused instead of driven again; the JSON names the file (``same_as``)."""
+    plain = out.eval_json(label[:-len("_best")]) if label.endswith("_best") else None
+    if plain is None or not plain.exists():
+        return None
+    import json
+
+    try:
+        done = json.loads(plain.read_text())
+    except (OSError, ValueError):
+        return None
+    wanted = task.scenarios.num_scenarios if episodes is None else int(episodes)
+    if (done.get("step") != step or done.get("checkpoint_kind") != "latest" or done.get("policy") != "deterministic"
+            or done.get("task") != json.loads(json.dumps(json_safe(task.describe())))
+            or len(done.get("episodes", [])) != wanted):
+        return None
+    return {"task": done["task"], "summary": done["summary"], "episodes": done["episodes"], "seconds": 0.0,
+            "workers": done.get("workers", 1), "same_as": plain.name}

@@ -16,6 +16,7 @@ SCENARIO_SETS: Dict[str, Tuple[int, int]] = {
     "test": (1000, 50),  # 50 distinct held-out scenarios
     "val": (500, 20),  # 20 more held-out scenarios that choose a policy (train.val_every), never score it
     "long": (2000, 50),  # 50 unseen scenarios on a ~3x longer road (generalisation table)
+    "fresh": (3000, 50),  # 50 more CC maps that no decision has used: they only report (docs/experiments.md)
 }
 
 # MetaDrive 0.4.3's block letters (PGBlockDistConfig, "v2"; a test compares with the installed

@@ -62,6 +62,45 @@ class GridSpec:
     cells: Tuple[Cell, ...]
     eval_sets: Tuple[str, ...]
     description: str
+    # every cell drives the task of this algorithm's preset: its env and world_model blocks apply to
+    # all cells (same observation, reward, scenario sets and starts; one world-model configuration)
+    task_from: str = "dreamer-sac"
+
+
+TASK_BLOCKS = ("env", "world_model")
+
+
+def task_sets(spec: GridSpec, preset: str) -> List[str]:
+    """The ``--set`` items that give every cell of ``spec`` the task of ``spec.task_from`` at ``preset``."""
+    block = registry.get(spec.task_from).presets.get(preset, {})
+    out: List[str] = []
+    for name in TASK_BLOCKS:
+        for key, value in block.get(name, {}).items():
+            out.append(f"{name}.{key}={format_value(value)}")
+    return out
+
+
+def parse_seeds(text: Any) -> List[int]:
+    """``3`` -> seeds 0, 1, 2 (a count); ``10-12`` -> 10, 11, 12; ``10,11,12`` -> those."""
+    s = str(text).strip()
+    try:
+        if "," in s:
+            seeds = [int(x) for x in s.split(",") if x.strip()]
+        elif "-" in s.lstrip("-"):
+            first, last = (int(x) for x in s.split("-", 1))
+            if last < first:
+                raise ValueError
+            seeds = list(range(first, last + 1))
+        else:
+            count = int(s)
+            if count < 1:
+                raise ConfigError(f"--seeds {s}: must be >= 1 (a count), A-B or a comma list")
+            seeds = list(range(count))
+    except ValueError:
+        raise ConfigError(f"--seeds {s!r}: give a count (3), a range (10-12) or a list (10,11,12)") from None
+    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        raise ConfigError(f"--seeds {s!r}: seeds must be distinct and >= 0")
+    return seeds
 
 
 def format_value(value: Any) -> str:
@@ -94,16 +133,16 @@ GRIDS: Dict[str, GridSpec] = {
     "compare": GridSpec(
         "compare",
         tuple(Cell(algo, algo, {}, algo) for algo in registry.compare_algos()),
-        ("long", "test"),
+        ("test", "long", "fresh"),
         "Fig. 3 (training return) and Table 2 (generalization on the long road): the four methods",
     ),
     "horizon": GridSpec(
         "horizon",
         tuple(Cell(f"H{h}", "dreamer-sac", {"dreamer_sac.horizon": h}, f"H={h}") for h in paper_numbers.HORIZONS),
-        ("test",),
+        ("test", "fresh"),
         "Fig. 4 (return vs rollout horizon H) and Fig. 5 (Q mean, Q std, world-model loss vs H)",
     ),
-    "ablation": GridSpec("ablation", _ablation_cells(), ("test",), "Table 3: ablations A1-A8"),
+    "ablation": GridSpec("ablation", _ablation_cells(), ("test", "fresh"), "Table 3: ablations A1-A8"),
 }
 EXPERIMENTS = tuple(GRIDS) + ("bias",)
 
@@ -113,13 +152,19 @@ def cli_prefix() -> List[str]:
     return [sys.executable, "-m", "dreamer_sac.cli"]
 
 
-def run_action(run_dir: Path, eval_sets: Sequence[str]) -> str:
+def eval_labels(eval_sets: Sequence[str], selection: bool) -> List[str]:
+    """The evaluations a run of a grid gets: the final policy on every set (``eval_<set>.json``, the
+    paper's), and with model selection the validation-selected one too (``eval_<set>_best.json``)."""
+    return [label for s in eval_sets for label in ([s, f"{s}_best"] if selection else [s])]
+
+
+def run_action(run_dir: Path, labels: Sequence[str]) -> str:
     """What a run directory needs: skip (finished and evaluated), eval, resume or fresh."""
     from dreamer_sac.training.checkpoint import CheckpointError, latest_checkpoint
 
     run = RunDir(run_dir)
     if run.summary.exists():
-        return "skip" if all(run.eval_json(s).exists() for s in eval_sets) else "eval"
+        return "skip" if all(run.eval_json(s).exists() for s in labels) else "eval"
     try:
         has_ckpt = latest_checkpoint(run.checkpoints) is not None
     except CheckpointError:  # a dangling pointer: no usable checkpoint
@@ -130,7 +175,7 @@ def run_action(run_dir: Path, eval_sets: Sequence[str]) -> str:
 @dataclass
 class GridOptions:
     preset: str = "cpu"
-    seeds: int = 3
+    seeds: Any = 3  # a count (seeds 0..n-1), "A-B" or "a,b,c" (parse_seeds)
     sets: Sequence[str] = ()
     minutes: Optional[float] = None
     episodes: Optional[int] = None
@@ -151,29 +196,31 @@ def plan(spec: GridSpec, out_dir: Path, opts: GridOptions) -> Tuple[List[Cell], 
         if unknown:
             raise ConfigError(f"unknown cell(s) {unknown} for grid {spec.name!r}: known {[c.name for c in cells]}")
         cells = [c for c in cells if c.name in set(opts.cells)]
-    if opts.seeds < 1:
-        raise ConfigError(f"--seeds {opts.seeds}: must be >= 1")
+    seeds = parse_seeds(opts.seeds)
     global_keys = set(parse_set_args(opts.sets))
     # the trainer's own final evaluation would repeat the grid's `eval` on the test set (50
-    # episodes): skip it, unless --set asks for it
-    global_sets = ([] if FINAL_EVAL_KEY in global_keys else [f"{FINAL_EVAL_KEY}=0"]) + list(opts.sets)
+    # episodes): skip it, unless --set asks for it; the task comes first, so --set may change it
+    global_sets = (task_sets(spec, opts.preset) + ([] if FINAL_EVAL_KEY in global_keys else [f"{FINAL_EVAL_KEY}=0"])
+                   + list(opts.sets))
     episodes: Dict[str, int] = {}
+    labels: Dict[str, List[str]] = {}
     for cell in cells:
         clash = sorted(global_keys & set(cell.overrides))
         if clash:
             print(f"[experiment] note: cell {cell.name} defines {clash}; its own value wins over --set", flush=True)
         resolve(cell.algo, opts.preset, global_sets + cell.set_args())  # validates, raising ConfigError
-        cfg = resolve(cell.algo, opts.preset, list(opts.sets) + cell.set_args())
+        cfg = resolve(cell.algo, opts.preset, task_sets(spec, opts.preset) + list(opts.sets) + cell.set_args())
         episodes[cell.name] = opts.episodes or cfg.train.final_eval_episodes or cfg.train.eval_episodes
+        labels[cell.name] = eval_labels(spec.eval_sets, cfg.train.val_every > 0)
     device = ["--device", opts.device] if opts.device else []
     minutes = ["--minutes", str(opts.minutes)] if opts.minutes is not None else []
     tasks = []
     for cell in cells:
-        for seed in range(opts.seeds):
+        for seed in seeds:
             key = f"{cell.name}/seed{seed}"
             run_dir, log_dir = (out_dir / key).resolve(), (out_dir / LOG_DIR / key).resolve()
             _check_existing_run(run_dir, cell, opts.preset)
-            action = run_action(run_dir, spec.eval_sets)
+            action = run_action(run_dir, labels[cell.name])
             commands: List[Tuple[str, List[str]]] = []
             if action == "fresh":
                 sets = [a for s in global_sets + cell.set_args() for a in ("--set", s)]
@@ -184,18 +231,18 @@ def plan(spec: GridSpec, out_dir: Path, opts: GridOptions) -> Tuple[List[Cell], 
                 commands.append(("train", cli_prefix() + ["train", "--resume", str(run_dir), "--no-progress"]
                                  + minutes + device))
             if action == "skip":
-                eval_sets: List[str] = []
+                todo: List[str] = []
             elif action == "eval":  # trained: only the evaluations that are missing
-                eval_sets = [s for s in spec.eval_sets if not RunDir(run_dir).eval_json(s).exists()]
+                todo = [s for s in labels[cell.name] if not RunDir(run_dir).eval_json(s).exists()]
             else:  # (re)trained: evaluate the new weights on every set
-                eval_sets = list(spec.eval_sets)
-            for scenarios in eval_sets:
-                video = ["--video"] if (seed == 0 and scenarios == spec.eval_sets[0]) else []
-                commands.append((f"eval_{scenarios}", cli_prefix() + [
-                    "eval", str(run_dir), "--selected", "--scenarios", scenarios, "--episodes",
-                    str(episodes[cell.name])]
-                    + video + device))
-            expected = [RunDir.SUMMARY] + [RunDir(run_dir).eval_json(s).name for s in spec.eval_sets]
+                todo = list(labels[cell.name])
+            for label in todo:
+                scenarios, best = (label[:-len("_best")], ["--best"]) if label.endswith("_best") else (label, [])
+                video = ["--video"] if (seed == seeds[0] and label == labels[cell.name][0]) else []
+                commands.append((f"eval_{label}", cli_prefix() + [
+                    "eval", str(run_dir), "--scenarios", scenarios, "--episodes", str(episodes[cell.name])]
+                    + best + video + device))
+            expected = [RunDir.SUMMARY] + [RunDir(run_dir).eval_json(s).name for s in labels[cell.name]]
             tasks.append(RunTask(key, cell.name, seed, str(run_dir), str(log_dir), action, commands, expected))
     return cells, tasks, episodes
 
@@ -233,15 +280,16 @@ def run_grid(name: str, out_dir, opts: GridOptions, runner: Optional[CommandRunn
     cells, tasks, episodes = plan(spec, out_dir, opts)
     out_dir.mkdir(parents=True, exist_ok=True)
     header = {
-        "experiment": name, "description": spec.description, "preset": opts.preset, "seeds": opts.seeds,
-        "sets": list(opts.sets), "eval_sets": list(spec.eval_sets), "episodes": episodes, "minutes": opts.minutes,
+        "experiment": name, "description": spec.description, "preset": opts.preset, "seeds": parse_seeds(opts.seeds),
+        "sets": list(opts.sets), "task_sets": task_sets(spec, opts.preset), "eval_sets": list(spec.eval_sets),
+        "episodes": episodes, "minutes": opts.minutes,
         "backend": opts.backend, "workers": opts.workers, "machine": machine_description(),
         "cells": [{"name": c.name, "algo": c.algo, "overrides": dict(c.overrides), "label": c.label} for c in cells],
         "started": time.time(),
     }
     state = GridState(out_dir / GRID_FILE, header, tasks)
     todo = [t for t in tasks if t.action != "skip"]
-    print(f"[experiment] {name} ({opts.preset}, {len(cells)} cells x {opts.seeds} seeds) in {out_dir}: "
+    print(f"[experiment] {name} ({opts.preset}, {len(cells)} cells x seeds {header['seeds']}) in {out_dir}: "
           f"{len(tasks) - len(todo)} finished, {len(todo)} to run", flush=True)
     try:
         if opts.backend == "ray":

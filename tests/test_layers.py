@@ -139,3 +139,13 @@ def test_the_checks_see_function_level_and_relative_imports_and_cycles(tmp_path)
     assert layer_of("dreamer_sac.training.loop") > layer_of("dreamer_sac.world_model.probe")
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_package_module_is_over_450_lines():
+    """The architecture's limit: a module past it is split along its seams (docs/architecture.md)."""
+    from pathlib import Path
+
+    package = Path(__file__).resolve().parents[1] / "dreamer_sac"
+    long = {str(p.relative_to(package)): n for p in package.rglob("*.py")
+            if (n := len(p.read_text().splitlines())) > 450}
+    assert not long, f"modules over 450 lines: {long}"

@@ -99,3 +99,13 @@ def train_killed_after_checkpoint(monkeypatch, train, step: int) -> None:
     with pytest.raises(Killed):
         train()
     monkeypatch.setattr(loop.Trainer, "_checkpoint", original)
+
+
+def filled_replay(rows: int = 200, seed: int = 0, image=(5, 16, 16), vector_dim: int = 125, action_dim: int = 2):
+    """A SequenceReplay of ``rows`` random rows (one random_sequence_batch stream)."""
+    from dreamer_sac.replay import SequenceReplay
+
+    replay = SequenceReplay(rows, image, vector_dim, action_dim, seed=seed)
+    batch = random_sequence_batch(1, rows, image, vector_dim, action_dim, seed=seed)
+    replay.add_batch(**{k: v[0].numpy() for k, v in batch.as_dict().items()})
+    return replay

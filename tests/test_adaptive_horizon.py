@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from helpers import random_sequence_batch, tiny_world_model_config
+from helpers import filled_replay, random_sequence_batch, tiny_world_model_config
 
 import dreamer_sac
 from dreamer_sac.agents.config import DreamerSACConfig, SACConfig
@@ -205,7 +205,12 @@ def test_config_errors_name_the_field(sets, match):
     (["dreamer_sac.uncertainty=kl_head"], r"^dreamer_sac.uncertainty='kl_head' needs world_model.kl_head=True$"),
 ])
 def test_adaptive_signal_without_its_heads_fails_with_one_message(sets, match):
-    cfg = dreamer_sac.make_config("dreamer-sac", "debug", ["dreamer_sac.horizon_mode=adaptive", *sets], device="cpu")
+    # when the config is checked (Config.validate), before anything is built or written
+    with pytest.raises(ConfigError, match=match):
+        dreamer_sac.make_config("dreamer-sac", "debug", ["dreamer_sac.horizon_mode=adaptive", *sets], device="cpu")
+    # and by the agent, for a config assembled by hand
+    cfg = dreamer_sac.make_config("dreamer-sac", "debug", sets, device="cpu")
+    cfg.dreamer_sac.horizon_mode = "adaptive"
     with pytest.raises(ConfigError, match=match):
         dreamer_sac.build_agent(cfg)
     # the fixed horizon uses no signal: the same fields build
@@ -223,11 +228,6 @@ def tiny_agent(seed=0, wm_fields=None, **cfg_fields) -> DreamerSACAgent:
                            IMAGE, 125, 2, batch_size=B, seq_len=T, device="cpu")
 
 
-def filled_replay(rows=200, seed=0) -> SequenceReplay:
-    replay = SequenceReplay(rows, IMAGE, 125, 2, seed=seed)
-    batch = random_sequence_batch(1, rows, IMAGE, 125, 2, seed=seed)
-    replay.add_batch(**{k: v[0].numpy() for k, v in batch.as_dict().items()})
-    return replay
 
 
 def fixed_rollout(N, F, stops, leaf=False):

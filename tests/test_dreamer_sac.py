@@ -8,7 +8,7 @@ import weakref
 import numpy as np
 import pytest
 import torch
-from helpers import random_sequence_batch
+from helpers import filled_replay, random_sequence_batch
 
 from dreamer_sac.agents import dreamer_sac as ds
 from dreamer_sac.agents.config import DreamerSACConfig, SACConfig
@@ -34,11 +34,6 @@ def tiny_agent(horizon=3, use_real=True, td_target="nstep", seed=0, **wm_fields)
                            IMAGE, 125, 2, batch_size=B, seq_len=T, device="cpu")
 
 
-def filled_replay(rows=200, seed=0) -> SequenceReplay:
-    replay = SequenceReplay(rows, IMAGE, 125, 2, seed=seed)
-    batch = random_sequence_batch(1, rows, IMAGE, 125, 2, seed=seed)
-    replay.add_batch(**{k: v[0].numpy() for k, v in batch.as_dict().items()})
-    return replay
 
 
 def test_real_transitions_pick_valid_rows_and_next_states():

@@ -154,6 +154,18 @@ def real_nstep_rows(feat: torch.Tensor, batch: SequenceBatch, sac: SAC, gamma: f
     return y[links]
 
 
+def imagination_starts(posterior, batch: SequenceBatch, mask_terminal: bool, device):
+    """Every posterior state of the batch, stop-gradient and flattened, as a rollout start; with
+    ``mask_terminal`` none at the final observation of a terminated episode (its reward and
+    continue heads were never trained there). Returns (starts, how many were masked)."""
+    start = posterior.detach().flatten() if hasattr(posterior, "flatten") else posterior
+    if not mask_terminal:
+        return start, 0
+    keep = start_mask(batch).reshape(-1).to(device) > 0.5
+    n_masked = int(keep.numel() - keep.sum())
+    return (start[keep] if n_masked else start), n_masked
+
+
 def build_sac_rows(agent: "DreamerSACAgent", posterior, batch: SequenceBatch) -> SACRows:
     """Steps 2-3 of the iteration: the critic targets and the actor states of both sources."""
     world_model, sac, cfg = agent.world_model, agent.sac, agent.cfg
@@ -177,12 +189,7 @@ def build_sac_rows(agent: "DreamerSACAgent", posterior, batch: SequenceBatch) ->
     agent.last_horizon_stats = None
     if cfg.horizon_mode == "adaptive":
         with timing.phase("imagination"):
-            start = posterior.detach().flatten() if hasattr(posterior, "flatten") else posterior
-            if cfg.mask_terminal_starts:
-                keep = start_mask(batch).reshape(-1).to(feat.device) > 0.5
-                n_masked = int(keep.numel() - keep.sum())
-                if n_masked:
-                    start = start[keep]
+            start, n_masked = imagination_starts(posterior, batch, cfg.mask_terminal_starts, feat.device)
             roll = agent.imagine_adaptive(agent.imagination_policy, start, cfg.max_horizon)
             ifeat, iaction, ireward, icont, stops = roll.feat, roll.action, roll.reward, roll.cont, roll.stops
             L, N = ireward.shape
@@ -206,13 +213,7 @@ def build_sac_rows(agent: "DreamerSACAgent", posterior, batch: SequenceBatch) ->
         agent.last_horizon_stats = horizon_stats(roll, cfg.max_horizon)
     elif cfg.horizon > 0:
         with timing.phase("imagination"):
-            start = posterior.detach().flatten() if hasattr(posterior, "flatten") else posterior
-            if cfg.mask_terminal_starts:
-                # no rollout from the final observation of a terminated episode (untrained heads there)
-                keep = start_mask(batch).reshape(-1).to(feat.device) > 0.5
-                n_masked = int(keep.numel() - keep.sum())
-                if n_masked:
-                    start = start[keep]
+            start, n_masked = imagination_starts(posterior, batch, cfg.mask_terminal_starts, feat.device)
             roll = agent.imagine(agent.imagination_policy, start, cfg.horizon)
             ifeat, iaction, ireward, icont = roll.feat, roll.action, roll.reward, roll.cont
             if cfg.td_target == "nstep":

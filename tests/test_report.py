@@ -242,3 +242,25 @@ def test_best_and_sampled_evaluations_do_not_replace_the_plain_one(tmp_path):
     assert "### `test` scenarios (deterministic policy; newest checkpoint)" in text
     assert "### `test` scenarios (deterministic policy; validation-selected checkpoint (RUN/best); file `eval_test_best.json`)" in text
     assert "### `test` scenarios (sampled policy; newest checkpoint; file `eval_test_stochastic.json`)" in text
+
+
+def test_adaptive_horizon_runs_get_their_section_and_figure(tmp_path):
+    """Runs with the adaptive horizon's metrics get the effective-horizon figure and a table of the
+    run means; a report without such runs has no such section."""
+    for seed, (h, cut) in enumerate([(4.0, 0.5), (6.0, 0.3)]):
+        run = tmp_path / "adaptive" / f"seed{seed}"
+        make_run(run, seed=seed, sets=["dreamer_sac.horizon_mode=adaptive", "dreamer_sac.max_horizon=15"])
+        with open(run / "metrics.jsonl", "a") as f:
+            for step in (250, 500, 750, 1000):
+                f.write(json.dumps({"step": step, "time": 0.0, "train/imagine/effective_horizon_mean": h,
+                                    "train/imagine/cut_early_share": cut}) + "\n")
+    make_run(tmp_path / "fixed" / "seed0")
+    path, figures = write_report(tmp_path)
+    text = path.read_text()
+    assert "## Adaptive imagination horizon" in text
+    assert any(f.name == "adaptive_horizon.png" and f.exists() for f in figures)
+    row = _row(text.split("## Adaptive imagination horizon")[1], "adaptive")
+    assert "| 2 | 5.00 [4.00, 6.00] | 0.40 [0.30, 0.50] |" in row
+    assert "fixed" not in text.split("## Adaptive imagination horizon")[1].split("##")[0]
+    plain, _ = write_report(tmp_path / "fixed")
+    assert "Adaptive imagination horizon" not in plain.read_text()

@@ -272,6 +272,24 @@ class Report:
                   fmt_ci(*r["q_mean"], 2), fmt_ci(*r["q_std"], 2), fmt_ci(*r["wm_loss"], 1)] for r in rows]
         self.add(_table(["H", "Seeds", "Test return", "Paper", "Q mean", "Q std", "WM loss"], table))
 
+    def adaptive_horizon(self) -> None:
+        """Runs with dreamer_sac.horizon_mode=adaptive (docs/adaptive_horizon.md): the effective
+        horizon over training, per group, and its mean and early-cut share."""
+        key, cut = "train/imagine/effective_horizon_mean", "train/imagine/cut_early_share"
+        runs = [r for r in self.logs.runs if np.isfinite(r.series(key)[1]).any()]
+        if not runs:
+            return  # a switch beyond the paper: no section (and no skip note) without such runs
+        self.add("## Adaptive imagination horizon (beyond the paper)")
+        groups = grouped(runs, self._order())
+        path = plot_training_curves(groups, self.fig_dir / "adaptive_horizon.png",
+                                    "Effective imagination horizon, mean and 95% CI over seeds", key=key,
+                                    ylabel="mean effective horizon", window=1)
+        self.figure(path, "Mean effective horizon of the imagined rollouts against env steps "
+                          "(dreamer_sac.horizon_mode=adaptive; one logged value per log_every env steps)")
+        rows = [[group, len(g), fmt_ci(*_ci_of([float(np.nanmean(r.series(key)[1])) for r in g]), 2),
+                 fmt_ci(*_ci_of([float(np.nanmean(r.series(cut)[1])) for r in g]), 2)] for group, g in groups.items()]
+        self.add(_table(["Group", "Seeds", "Effective horizon (run mean)", "Share cut early"], rows))
+
     def table3(self) -> None:
         self.add("## Table 3: ablations")
         runs = self.logs.of_experiment("ablation")
@@ -350,7 +368,7 @@ class Report:
     def render(self) -> str:
         self.header()
         for section in (self.runs_table, self.training_curves, self.evaluations, self.table2, self.horizon,
-                        self.table3, self.bias, self.gifs):
+                        self.adaptive_horizon, self.table3, self.bias, self.gifs):
             section()
         if self.skipped:
             self.add(f"_Sections without logs here: {', '.join(self.skipped)}._")

@@ -53,12 +53,16 @@ def training_curve(runs: Sequence[RunLog], key: str = RETURN_KEY, window: int = 
 
 
 def plot_training_curves(groups: Dict[str, List[RunLog]], path: Path, title: str,
-                         labels: Optional[Dict[str, str]] = None, x: str = "step") -> Optional[Path]:
+                         labels: Optional[Dict[str, str]] = None, x: str = "step", key: str = RETURN_KEY,
+                         ylabel: str = "episode return", window: int = SMOOTH_EPISODES) -> Optional[Path]:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.2))
     drawn = 0
     for i, (name, runs) in enumerate(groups.items()):
-        curve = training_curve(runs, x=x)
+        runs = [r for r in runs if np.isfinite(r.series(key)[1]).any()]
+        if not runs:
+            continue
+        curve = training_curve(runs, key=key, window=window, x=x)
         if curve is None:
             continue
         steps, mean, low, high = curve
@@ -70,14 +74,14 @@ def plot_training_curves(groups: Dict[str, List[RunLog]], path: Path, title: str
             ax.plot(steps, mean, color=color, label=label)
             ax.fill_between(steps, low, high, color=color, alpha=0.2, linewidth=0)
         algo = runs[0].algo
-        if name == algo and algo in paper.FINAL_RETURN:
+        if key == RETURN_KEY and name == algo and algo in paper.FINAL_RETURN:
             ax.axhline(paper.FINAL_RETURN[algo], color=color, linestyle=":", linewidth=1)
         drawn += 1
     if not drawn:
         plt.close(fig)
         return None
     ax.set_xlabel("environment step" if x == "step" else "training wall time (min)")
-    ax.set_ylabel("episode return")
+    ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)

@@ -78,16 +78,14 @@ class WorldModelConfig:
         metadata={"range": ">= 1", "help": "Weight of the rows that end an episode (terminated_t = 1: crash, "
                                             "out of road, arrival) in the reward-head and continue-head losses, "
                                             "a weighted mean over the transition rows; 1 = every row alike (the "
-                                            "paper; DreamerV3). Issue 12 causes 6/7: ~1-2% of rows terminate and the "
-                                            "trained heads miss vehicle crashes and arrivals. Not measured yet."})
+                                            "paper; DreamerV3). Screened harmful at 10 (docs/world_model.md)."})
     head_input: str = field(
         default="state_action",
         metadata={"help": "What the reward and continue heads read for the transition (s_t, a_t) -> s_{t+1}: "
                           "'state_action' = concat(feature(s_t), a_t), the paper's R(s_t, a_t) (Eq. 3); "
                           "'next_state' = feature(s_{t+1}), the state the transition leads to (DreamerV3's "
                           "alignment: in training the posterior of o_{t+1}, which shows a crash that happened; "
-                          "in imagination the prior). Issue 12 cause 6: with 'state_action' the trained heads "
-                          "do not foresee crashes on new scenarios.",
+                          "in imagination the prior). Screened, not adopted (docs/world_model.md).",
                   "choices": ("state_action", "next_state")})
     # --- two-hot bins (symlog space) -------------------------------------------------------------
     reward_bins: int = field(default=255, metadata={"range": ">= 2", "help": "Number of two-hot bins of the R_term head."})

@@ -91,7 +91,8 @@ class LayerNorm(nn.LayerNorm):
     with 2 threads, 99% there with one thread; this path: 1e-7 to 7e-6. The input gradient is the
     same either way (0.2-0.3%, bf16 rounding). ``world_model.norm_precision``: 'auto' (default)
     = this on CPU, torch's kernel on CUDA (whose layer_norm accumulates them in float32); 'fp32' =
-    this everywhere; 'autocast' = torch's kernel everywhere, as runs before 2026-12-17 trained. A float32 (or float64) input takes ``nn.LayerNorm``'s path unchanged."""
+    this everywhere; 'autocast' = torch's kernel everywhere, as runs saved before this path trained.
+    A float32 (or float64) input takes ``nn.LayerNorm``'s path unchanged."""
 
     fp32: bool = True  # world_model.norm_precision != "autocast" (set_norm_options)
     # norm_precision == "auto": float32 inside only on CPU; CUDA's layer_norm kernels already

@@ -249,12 +249,14 @@ def test_eval_stochastic_samples_the_policy_and_names_its_files(run_dir, tmp_pat
 
     seen = []
 
-    def fake_evaluate(agent, task, episodes, video_path=None, timeout=120.0, worker_name="eval", explore=False):
+    def fake_evaluate(agent, task, episodes, video_path=None, timeout=120.0, worker_name="eval", explore=False,
+                      workers=1):
         seen.append((explore, worker_name))
         stats = EpisodeStats()
         stats.add(1.0, {"distance": 10.0, "speed_kmh": 12.5, "route_completion": 0.9, "truncated": True})
         eps = [{**stats.summary(), **stats.end_state()}]
-        return {"task": task.describe(), "summary": summarize_episodes(eps), "episodes": eps, "seconds": 0.0}
+        return {"task": task.describe(), "summary": summarize_episodes(eps), "episodes": eps, "seconds": 0.0,
+                "workers": workers}
 
     monkeypatch.setattr(evaluate_cmd, "evaluate", fake_evaluate)
     assert cli_main(["eval", str(run_dir), "--out", str(tmp_path / "s"), "--stochastic"]) == 0
@@ -276,7 +278,8 @@ def test_eval_threads_sets_torch_threads_and_rejects_zero(run_dir, tmp_path, mon
         stats = EpisodeStats()
         stats.add(1.0, {"distance": 10.0, "speed_kmh": 12.5, "route_completion": 0.9, "truncated": True})
         eps = [{**stats.summary(), **stats.end_state()}]
-        return {"task": task.describe(), "summary": summarize_episodes(eps), "episodes": eps, "seconds": 0.0}
+        return {"task": task.describe(), "summary": summarize_episodes(eps), "episodes": eps, "seconds": 0.0,
+                "workers": kwargs.get("workers", 1)}
 
     monkeypatch.setattr(evaluate_cmd, "evaluate", fake_evaluate)
     before = torch.get_num_threads()

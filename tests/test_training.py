@@ -230,13 +230,13 @@ def test_evaluation_worker_that_dies_mid_evaluation_is_replaced_with_the_start_r
     original = callbacks.evaluate_policy
     calls = {"n": 0}
 
-    def dies_once(agent, worker, *args, **kwargs):
+    def dies_once(agent, pool, *args, **kwargs):
         calls["n"] += 1
-        if calls["n"] == 1:  # the worker dies before the evaluation's first reset; its replacement fails to start once
-            os.kill(worker.pid, signal.SIGKILL)
-            worker._proc.join(timeout=10)
+        if calls["n"] == 1:  # a worker dies before the evaluation's first reset; its replacement fails to start once
+            os.kill(pool[0].pid, signal.SIGKILL)
+            pool[0]._proc.join(timeout=10)
             fail["eval-test-env"] = 1
-        return original(agent, worker, *args, **kwargs)
+        return original(agent, pool, *args, **kwargs)
 
     monkeypatch.setattr(callbacks, "EnvWorker", FlakyStart)
     monkeypatch.setattr(callbacks, "evaluate_policy", dies_once)

@@ -1,5 +1,5 @@
 """Every number the paper reports in Sec. 4 (its tables and the values its figure captions and text
-quote), so the report can print them beside ours. Source: /work/shared/paper/dreamer-sac.tex.
+quote), so the report can print them beside ours. Source: the paper (Dreamer-SAC, Sec. 4).
 
 Keys follow our own names: algorithms as in ``dreamer_sac.presets.ALGOS``, Table 2 metrics as in
 :func:`dreamer_sac.training.evaluation.summarize_episodes`, ablation rows by their paper IDs.

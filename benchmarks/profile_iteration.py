@@ -466,8 +466,8 @@ def markdown(res):
              "",
              f"**Load**: 1-min load average {_num((la['before']['loadavg_1_5_15'] or [None])[0], '.2f')} before, "
              f"{_num((la['after']['loadavg_1_5_15'] or [None])[0], '.2f')} after, on {os.cpu_count()} cores. "
-             "Measured under that load (other engineers' tests on the same cores): shares and FLOPs are "
-             "meaningful, absolute ms are not.",
+             "Shares and FLOPs are what to read; the ms vary from run to run (on a shared 2-core VM one "
+             "iteration's time varied by up to 1.6x within one run), so compare ms only side by side.",
              "",
              "| phase | ms | share | GFLOP | GFLOP/s | aten ops | in ops |",
              "|---|---:|---:|---:|---:|---:|---:|"]

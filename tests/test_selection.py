@@ -92,11 +92,11 @@ def _train(out: Path, extra=()) -> int:
 SCRIPTED_VAL = {24: 5.0, 36: 9.0, 48: 1.0}
 
 
-def _scripted_val(original):
+def _scripted_val(original, returns=SCRIPTED_VAL):
     def evaluate(self, episodes, scenarios="test", video_path=None):
         metrics = original(self, episodes, scenarios, video_path)
         if scenarios == "val":
-            metrics["return_mean"] = SCRIPTED_VAL[self.counters["step"]]
+            metrics["return_mean"] = returns[self.counters["step"]]
         return metrics
     return evaluate
 
@@ -200,19 +200,9 @@ def test_eval_best_reuses_the_final_evaluation_when_the_final_policy_is_the_best
     """A grid evaluates the final and the selected policy; when the last validation won, both are
     one set of weights, so `eval --best` takes the newest checkpoint's evaluation of the same task
     (named in same_as) instead of driving it again; on another task or episode count it drives."""
-    scripted = {24: 1.0, 36: 2.0, 48: 3.0}  # the final policy validates best
-
-    def evaluate(original):
-        def run(self, episodes, scenarios="test", video_path=None):
-            metrics = original(self, episodes, scenarios, video_path)
-            if scenarios == "val":
-                metrics["return_mean"] = scripted[self.counters["step"]]
-            return metrics
-        return run
-
     out = tmp_path / "run"
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(loop.Trainer, "evaluate", evaluate(loop.Trainer.evaluate))
+    with pytest.MonkeyPatch.context() as mp:  # the final policy validates best
+        mp.setattr(loop.Trainer, "evaluate", _scripted_val(loop.Trainer.evaluate, {24: 1.0, 36: 2.0, 48: 3.0}))
         assert _train(out) == 0
     assert json.loads((out / "selection.json").read_text())["best_step"] == STEPS
     assert cli_main(["eval", str(out), "--episodes", "2"]) == 0

@@ -206,26 +206,28 @@ class EnvWorker:
 
 
 class LocalEnv:
-    """The same API as :class:`EnvWorker` for an env in this process (no overlap, no IPC)."""
+    """The same API as :class:`EnvWorker` for an env in this process (no overlap, no IPC); the
+    ``*_async`` calls run when their answer is asked for. ``LocalEnv(lambda: env)`` wraps an env
+    that exists already (one with only ``reset(options=)`` and ``step`` will do)."""
 
     def __init__(self, factory: Callable[[], Any]):
         self.factory = factory
         self.env = factory()
-        self.observation_space = self.env.observation_space
+        self.observation_space = getattr(self.env, "observation_space", None)
         self.action_space = self.env.action_space
         self._action = None
         self._reset = None
         self.connection = None  # answers are computed when asked for: always ready
 
     def reset(self, seed: Optional[int] = None, options: Optional[dict] = None):
-        return self.env.reset(seed=seed, options=options)
+        return self.env.reset(**({} if seed is None else {"seed": seed}), options=options)
 
     def reset_async(self, seed: Optional[int] = None, options: Optional[dict] = None) -> None:
-        self._reset = {"seed": seed, "options": options}
+        self._reset = (seed, options)
 
     def reset_wait(self):
-        kwargs, self._reset = self._reset, None
-        return self.env.reset(**kwargs)
+        (seed, options), self._reset = self._reset, None
+        return self.reset(seed, options)
 
     def step(self, action):
         return self.env.step(action)

@@ -200,8 +200,8 @@ def plan(spec: GridSpec, out_dir: Path, opts: GridOptions) -> Tuple[List[Cell], 
     global_keys = set(parse_set_args(opts.sets))
     # the trainer's own final evaluation would repeat the grid's `eval` on the test set (50
     # episodes): skip it, unless --set asks for it; the task comes first, so --set may change it
-    global_sets = (task_sets(spec, opts.preset) + ([] if FINAL_EVAL_KEY in global_keys else [f"{FINAL_EVAL_KEY}=0"])
-                   + list(opts.sets))
+    task = task_sets(spec, opts.preset)
+    global_sets = task + ([] if FINAL_EVAL_KEY in global_keys else [f"{FINAL_EVAL_KEY}=0"]) + list(opts.sets)
     episodes: Dict[str, int] = {}
     labels: Dict[str, List[str]] = {}
     for cell in cells:
@@ -209,7 +209,7 @@ def plan(spec: GridSpec, out_dir: Path, opts: GridOptions) -> Tuple[List[Cell], 
         if clash:
             print(f"[experiment] note: cell {cell.name} defines {clash}; its own value wins over --set", flush=True)
         resolve(cell.algo, opts.preset, global_sets + cell.set_args())  # validates, raising ConfigError
-        cfg = resolve(cell.algo, opts.preset, task_sets(spec, opts.preset) + list(opts.sets) + cell.set_args())
+        cfg = resolve(cell.algo, opts.preset, task + list(opts.sets) + cell.set_args())
         episodes[cell.name] = opts.episodes or cfg.train.final_eval_episodes or cfg.train.eval_episodes
         labels[cell.name] = eval_labels(spec.eval_sets, cfg.train.val_every > 0)
     device = ["--device", opts.device] if opts.device else []

@@ -151,27 +151,6 @@ def write_video(frames: List[np.ndarray], path: Path, fps: int = 10, scale: int 
     return path
 
 
-class _Deferred:
-    """An env with only ``reset``/``step`` seen through the async API (each call runs when its answer is asked for)."""
-
-    connection = None
-
-    def __init__(self, env):
-        self.env, self.action_space, self._call = env, env.action_space, None
-
-    def reset_async(self, **kwargs) -> None:
-        self._call = (self.env.reset, kwargs)
-
-    def step_async(self, action) -> None:
-        self._call = (self.env.step, {"action": action})
-
-    def reset_wait(self):
-        fn, kwargs = self._call
-        return fn(**kwargs)
-
-    step_wait = reset_wait
-
-
 @dataclass
 class _Drive:
     """One evaluation episode in progress on one env: its index, the policy's recurrent state."""
@@ -200,7 +179,10 @@ def evaluate_policy(agent, env, episodes: int, num_scenarios: int, scenario_offs
     noise is drawn in another order than with one worker."""
     import torch
 
-    envs = [e if hasattr(e, "reset_async") else _Deferred(e) for e in (env if isinstance(env, (list, tuple)) else [env])]
+    from dreamer_sac.envs.workers import LocalEnv
+
+    envs = [e if hasattr(e, "reset_async") else LocalEnv(lambda e=e: e)
+            for e in (env if isinstance(env, (list, tuple)) else [env])]
     drives = _Drives(agent, envs, episodes, num_scenarios, scenario_offset, video_path, reward_names(reward_parts),
                      explore)
     # with several simulators the policy acts on one core and leaves the other to them; acting at

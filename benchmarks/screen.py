@@ -26,7 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from dreamer_sac.experiments.stats import bootstrap_ci  # noqa: E402
+from dreamer_sac.experiments.stats import bootstrap_ci, diff_ci  # noqa: E402,F401  (screen.diff_ci: other scripts use it)
 
 THRESHOLD = 200.0
 KEYS = ("return_mean", "success_rate", "crash_rate", "out_of_road_rate", "route_completion_mean", "avg_speed_kmh")
@@ -60,16 +60,6 @@ def minutes_to(evals: List[Dict[str, float]], threshold: float):
         if e.get("return_mean") is not None and e["return_mean"] >= threshold:
             return e.get("minutes")
     return None
-
-
-def diff_ci(a: np.ndarray, b: np.ndarray, n: int = 4000, seed: int = 0):
-    """mean(b) - mean(a) and a percentile-bootstrap 95% interval (seeds resampled per arm)."""
-    rng = np.random.default_rng(seed)
-    ia = rng.integers(0, len(a), (n, len(a)))
-    ib = rng.integers(0, len(b), (n, len(b)))
-    boot = b[ib].mean(1) - a[ia].mean(1)
-    low, high = np.quantile(boot, [0.025, 0.975])
-    return float(b.mean() - a.mean()), float(low), float(high)
 
 
 def final_values(seeds: dict, key: str, only=None):

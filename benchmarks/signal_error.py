@@ -17,9 +17,13 @@ depths 1..H (the pooled number is what a threshold over every step of a rollout 
 signals use the recorded actions here, the actor's in training.
 
     python benchmarks/signal_error.py --run RUN --out OUT.json [--horizon 15 --trajectories 512 --context 5]
+                                      [--fit-heads 5 --fit-steps 3000]
 
 A signal is available when the run's world model has its heads (``disagreement``:
-world_model.prior_heads >= 2; ``kl_head``: world_model.kl_head); ``entropy`` always is.
+world_model.prior_heads >= 2; ``kl_head``: world_model.kl_head); ``entropy`` always is. A run
+trained without them (the fixed-horizon runs) gets them fitted post hoc on its frozen model with
+``--fit-heads K`` (:func:`fit_uncertainty_heads`; the heads read a detached h, so the fit optimises
+exactly their training losses), and all three signals are compared on one model.
 """
 
 from __future__ import annotations
@@ -36,30 +40,87 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 sys.path.insert(0, str(ROOT))
 
-
-def average_ranks(x: np.ndarray) -> np.ndarray:
-    """Ranks 0..n-1 of ``x`` with ties sharing their mean rank (the ranks Spearman's rho uses)."""
-    x = np.asarray(x, dtype=np.float64).reshape(-1)
-    order = np.argsort(x, kind="mergesort")
-    xs = x[order]
-    starts = np.r_[0, np.flatnonzero(np.diff(xs)) + 1]
-    ends = np.r_[starts[1:], xs.size]
-    ranks = np.empty(xs.size)
-    ranks[order] = np.repeat((starts + ends - 1) / 2.0, ends - starts)
-    return ranks
+from dreamer_sac.experiments.stats import average_ranks, spearman  # noqa: E402,F401  (signal_error.spearman)
 
 
-def spearman(x: Sequence[float], y: Sequence[float]) -> Optional[float]:
-    """Spearman's rank correlation (Pearson's r of the average ranks); None when it is undefined
-    (fewer than 3 finite pairs, or a constant side)."""
-    x, y = np.asarray(x, dtype=np.float64).reshape(-1), np.asarray(y, dtype=np.float64).reshape(-1)
-    ok = np.isfinite(x) & np.isfinite(y)
-    if ok.sum() < 3:
-        return None
-    rx, ry = average_ranks(x[ok]), average_ranks(y[ok])
-    rx, ry = rx - rx.mean(), ry - ry.mean()
-    denom = np.sqrt((rx * rx).sum() * (ry * ry).sum())
-    return None if denom == 0 else float((rx * ry).sum() / denom)
+def fit_uncertainty_heads(agent_or_world_model, replay, prior_heads: int = 5, kl_head: bool = True,
+                          steps: int = 3000, batch_rows: int = 1024, window: int = 64, max_rows: int = 60_000,
+                          lr: float = 3e-4, seed: int = 0) -> Dict[str, Any]:
+    """Give a trained world model the uncertainty heads it was trained without, fitted post hoc.
+
+    The heads read a detached h and never shape the representation (``WorldModel._loss``), so
+    fitting them afterwards on the frozen model optimises exactly their training losses: the K
+    extra priors' dynamics term KL(sg(q_t) || p_i(. | sg(h_t))) with free nats, and the KL head's
+    symlog MSE to KL(q_t || sg(p_t)). The posteriors of up to ``max_rows`` replay rows (windows of
+    ``window`` rows, filtered from each window's first row) are computed once; the heads are then
+    trained on random row batches of ``batch_rows`` for ``steps`` Adam steps. Heads the model
+    already has are kept (not refitted). Returns the fit's record (losses at start and end)."""
+    import torch
+
+    from dreamer_sac.world_model.distributions import symlog
+    from dreamer_sac.world_model.networks import MLP
+    from dreamer_sac.world_model.rssm import PriorEnsemble
+
+    wm = getattr(agent_or_world_model, "world_model", agent_or_world_model)
+    rssm, cfg = wm.rssm, wm.cfg
+    device = getattr(wm, "device", torch.device("cpu"))
+    gen = torch.Generator().manual_seed(seed)
+    new = []
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        if prior_heads >= 2 and rssm.prior_ensemble is None and rssm.discrete:  # disagreement: discrete latent
+            rssm.prior_ensemble = PriorEnsemble(prior_heads, cfg.deter, cfg.prior_head_units or cfg.hidden,
+                                                rssm.dist.stats_dim).to(device)
+            new.append("prior_heads")
+        if kl_head and rssm.kl_head is None:
+            rssm.kl_head = MLP(cfg.deter, 1, cfg.hidden, 1).to(device)
+            new.append("kl_head")
+    record: Dict[str, Any] = {"fitted": new, "steps": int(steps), "batch_rows": int(batch_rows), "lr": float(lr),
+                              "prior_heads": int(rssm.prior_ensemble.heads) if rssm.prior_ensemble is not None else 0}
+    if not new:
+        return record
+    # the posteriors of the replay's rows, once (frozen model)
+    first, last = replay.oldest, replay.total_added - window
+    starts = np.arange(first, max(first, last) + 1, window)[: max(1, max_rows // window)]
+    deter, logits, kl_rep = [], [], []
+    was_training = wm.training
+    wm.eval()
+    with torch.no_grad():
+        for i in range(0, starts.size, 16):
+            b = replay.gather(starts[i: i + 16], window, device)
+            post, prior = wm.observe(b.image, b.vector, b.action, b.is_first, sample=False)
+            _dyn, rep = rssm.kl_balanced(post, prior)
+            deter.append(post.deter.reshape(-1, post.deter.shape[-1]))
+            logits.append(post.logits.reshape(-1, *post.logits.shape[-2:]))
+            kl_rep.append(rep.reshape(-1))
+    if was_training:
+        wm.train()
+    deter, logits, kl_rep = torch.cat(deter), torch.cat(logits), torch.cat(kl_rep)
+    params = [q for name in new for q in (rssm.prior_ensemble if name == "prior_heads" else rssm.kl_head).parameters()]
+    opt = torch.optim.Adam(params, lr=lr)
+
+    def losses(idx):
+        out = {}
+        if "prior_heads" in new:
+            stats = rssm.ensemble_stats(deter[idx])
+            kl = rssm.dist.kl(logits[idx].unsqueeze(-3), stats["logits"])  # (rows, K)
+            out["prior_heads"] = torch.clamp(kl, min=cfg.free_nats).mean()
+        if "kl_head" in new:
+            out["kl_head"] = (rssm.kl_prediction(deter[idx]) - symlog(kl_rep[idx])).pow(2).mean()
+        return out
+
+    probe = torch.randint(0, deter.shape[0], (min(4096, deter.shape[0]),), generator=gen)
+    with torch.no_grad():
+        record["loss_start"] = {k: float(v) for k, v in losses(probe).items()}
+    for _ in range(steps):
+        idx = torch.randint(0, deter.shape[0], (batch_rows,), generator=gen)
+        opt.zero_grad(set_to_none=True)
+        sum(losses(idx).values()).backward()
+        opt.step()
+    with torch.no_grad():
+        record["loss_end"] = {k: float(v) for k, v in losses(probe).items()}
+    record["rows"] = int(deter.shape[0])
+    return record
 
 
 def signal_error(agent_or_world_model, replay, horizon: int = 15, num_trajectories: int = 512, seed: int = 0,
@@ -143,13 +204,24 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seeds the choice of windows")
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--device", default=None)
+    ap.add_argument("--fit-heads", type=int, default=0, metavar="K",
+                    help="fit K >= 2 extra prior heads and a KL head post hoc on the frozen model when the run has "
+                         "none (fit_uncertainty_heads), so all three signals are compared on one model")
+    ap.add_argument("--fit-steps", type=int, default=3000)
     args = ap.parse_args(argv)
     cfg, agent, step, run_dir = load_agent(Path(args.run), device=args.device)
     replay = load_replay(run_dir)
+    fit = None
+    if args.fit_heads:
+        if args.fit_heads < 2:
+            ap.error("--fit-heads K needs K >= 2 (disagreement is among the K heads)")
+        fit = fit_uncertainty_heads(agent, replay, prior_heads=args.fit_heads, steps=args.fit_steps,
+                                    lr=float(cfg.world_model.lr), seed=args.seed)
+        print(f"[signal_error] heads fitted post hoc: {fit}")
     result = signal_error(agent, replay, horizon=args.horizon, num_trajectories=args.trajectories, seed=args.seed,
                           context=args.context, batch_size=args.batch_size)
     result.update(run=str(run_dir), algo=cfg.algo, preset=cfg.preset, run_seed=cfg.seed, step=step,
-                  machine=machine_description())
+                  machine=machine_description(), heads_fitted_post_hoc=fit)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out, result)

@@ -118,6 +118,8 @@ def test_bias_experiment_loads_a_run_and_writes_json_and_figures(tmp_path, cfg):
     assert bias.main(args) == 0  # finds A3/seed0 under --out by itself
     result = json.loads((out / "bias.json").read_text())
     assert result["horizon"] == 3 and result["num_trajectories"] == 8 and result["cosine_deter"][0] == 1.0
+    assert result["tests"]["depths"] == [1, 3] and result["tests"]["cosine_deter_change"]["n"] == 8
+    assert result["histogram_windows"] == 8 and len(result["reward_real"][3]) == 8
     assert result["step"] == 60 and result["algo"] == "dreamer-sac" and result["run"] == str(run)
     assert (out / "figures" / "bias_curves.png").stat().st_size > 0
     assert (out / "figures" / "bias_hist.png").stat().st_size > 0
@@ -149,3 +151,29 @@ def test_next_state_heads_score_depth_k_at_the_predicted_state_k_plus_1(cfg, mon
     torch.testing.assert_close(nxt[:, :-1], feature[:, 1:])  # next_feature = the state one row later
     # windows of context + H + 1 = 6 rows inside one episode: 12-5 + 9-5 + 15-5 = 21 (>= 8 requested)
     assert out["num_trajectories"] == 8
+
+
+def test_bias_tests_are_hand_computed_per_window_differences():
+    """Claim 6's numbers (plan.md): per-window differences between the last depth and depth 1,
+    the rare-negative share difference at the last depth, and the real-negative rows' error."""
+    cos = np.array([[1.0, 0.9, 0.5], [1.0, 0.8, 0.6]])  # depth 2 - depth 1: -0.4, -0.2
+    err = np.array([[0.0, 1.0, 3.0], [0.0, 2.0, 2.0]])  # +2, 0
+    real = np.array([[0.5, 0.5, -40.0], [0.5, 0.2, 0.1]])  # one real terminal, at the last depth
+    pred = np.array([[0.4, 0.6, -30.0], [0.3, -12.0, -20.0]])  # predicted rare: window 0 and 1 at depth 2
+    t = bias.bias_tests(cos, cos * 2, err, real, pred)
+    assert t["depths"] == [1, 2] and t["rare_threshold"] == -10.0
+    assert t["cosine_deter_change"]["mean"] == pytest.approx(-0.3) and t["cosine_deter_change"]["n"] == 2
+    assert t["cosine_deter_change"]["low"] == pytest.approx(-0.4) and t["cosine_deter_change"]["high"] == pytest.approx(-0.2)
+    assert t["cosine_feature_change"]["mean"] == pytest.approx(-0.6)
+    assert t["reward_mae_change"]["mean"] == pytest.approx(1.0)
+    # depth 2: predicted rare in both windows, real in window 0 only -> per window (0, 1)
+    assert t["rare_negative_pred_share"] == 1.0 and t["rare_negative_real_share"] == 0.5
+    assert t["rare_negative_share_diff"]["mean"] == pytest.approx(0.5)
+    assert t["rare_negative_share_diff"]["low"] == 0.0 and t["rare_negative_share_diff"]["high"] == 1.0
+    # the one real row below -10 (window 0, depth 2): predicted -30 against -40
+    assert t["rare_negative_real_rows"] == 1
+    assert t["rare_negative_pred_minus_real"] == {"mean": 10.0, "low": 10.0, "high": 10.0, "n": 1}
+    none = bias.bias_tests(cos, cos, err, real * 0, pred * 0)  # no rare row at all: null, not an error
+    assert none["rare_negative_pred_minus_real"]["mean"] is None and none["rare_negative_real_rows"] == 0
+    with pytest.raises(ValueError, match="horizon of at least 1"):
+        bias.bias_tests(cos[:, :1], cos[:, :1], err[:, :1], real[:, :1], pred[:, :1])

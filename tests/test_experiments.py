@@ -302,3 +302,37 @@ def test_debug_horizon_grid_then_report_end_to_end(tmp_path):
     assert f"{ev['summary']['return_mean']:.1f}" in text
     assert (out / "figures" / "training_horizon.png").stat().st_size > 0
     assert "H1/seed0/eval_test.gif" in text
+
+
+def test_a_grid_continued_with_other_cells_keeps_the_other_runs_records(tmp_path):
+    """DREAMER_SAC_GRID_CELLS=H5, then H0, then H5 with another seed, on one folder: grid.json holds
+    every call's runs, the union of the seeds and of the cells, and a finished run is not run again."""
+    run_grid("horizon", tmp_path, opts(seeds="0-0", cells=["H5"]), runner=Recorder())
+    assert run_grid("horizon", tmp_path, opts(seeds="0-0", cells=["H0"]), runner=Recorder())["planned"] == ["H0/seed0"]
+    second = Recorder()
+    data = run_grid("horizon", tmp_path, opts(seeds="0-1", cells=["H5"]), runner=second)
+    assert second.runs("train") == ["H5/seed1"]  # H5/seed0 finished in the first call
+    on_disk = json.loads((tmp_path / "grid.json").read_text())
+    assert sorted(on_disk["runs"]) == ["H0/seed0", "H5/seed0", "H5/seed1"]
+    assert on_disk["runs"]["H0/seed0"]["status"] == "done" and on_disk["seeds"] == [0, 1]
+    assert [c["name"] for c in on_disk["cells"]] == ["H0", "H5"]  # the grid's order, not the calls'
+    assert on_disk["runs"]["H5/seed0"]["action"] == "skip"
+    assert data["planned"] == ["H5/seed0", "H5/seed1"] and "planned" not in on_disk
+    # a failed record of another cell does not make this invocation fail
+    on_disk["runs"]["H0/seed0"]["status"] = "failed"
+    (tmp_path / "grid.json").write_text(json.dumps(on_disk))
+    data = run_grid("horizon", tmp_path, opts(seeds="0-1", cells=["H5"]), runner=Recorder())
+    assert data["runs"]["H0/seed0"]["status"] == "failed"
+    assert not any(data["runs"][k]["status"] == "failed" for k in data["planned"])
+
+
+def test_adaptive_horizon_grid_cells_resolve_to_the_rule_and_its_heads():
+    cells = {c.name: c for c in GRIDS["adaptive_horizon"].cells}
+    assert sorted(cells) == ["adaptive15", "fixed15"] and GRIDS["adaptive_horizon"].eval_sets == ("test", "long", "fresh")
+    cfg = resolve("dreamer-sac", "cpu", cells["fixed15"].set_args())
+    assert cfg.dreamer_sac.horizon_mode == "fixed" and cfg.dreamer_sac.horizon == 15
+    for signal, heads in (("entropy", (0, False)), ("kl_head", (0, True)), ("disagreement", (5, False))):
+        adaptive = grid.adaptive_horizon_cells(signal)[0]
+        cfg = resolve("dreamer-sac", "cpu", adaptive.set_args())
+        assert (cfg.dreamer_sac.horizon_mode, cfg.dreamer_sac.max_horizon, cfg.dreamer_sac.uncertainty) == ("adaptive", 15, signal)
+        assert (cfg.world_model.prior_heads, cfg.world_model.kl_head) == heads

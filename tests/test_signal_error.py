@@ -79,3 +79,64 @@ def test_signal_error_on_a_debug_run_writes_json(tmp_path):
     again = signal_error.signal_error(agent, load_replay(run), horizon=3, num_trajectories=12, context=2, batch_size=12)
     for name in result["signals"]:  # the windows depend on the seed, not on the batch size
         np.testing.assert_allclose(again["signal_mean"][name], result["signal_mean"][name], rtol=1e-5, atol=1e-6)
+
+
+def test_heads_fitted_post_hoc_lower_their_training_losses_and_touch_nothing_else(tmp_path):
+    """A run trained without uncertainty heads gets them on its frozen model: the world model's
+    own loss (which includes the heads' terms once they exist) falls for both heads, and every other
+    parameter stays bit-identical."""
+    import torch
+
+    import dreamer_sac
+    from dreamer_sac.replay import SequenceReplay
+
+    # free nats 0: an untrained posterior is near its prior, so the heads' KL lies below the
+    # default 1 nat, where the clamp stops the gradient (a trained model's sharp posterior does not)
+    run = make_untrained_run(tmp_path / "run", sets=["world_model.free_nats=0"])
+    agent = dreamer_sac.load(run, device="cpu").agent
+    wm = agent.world_model
+    assert wm.available_signals() == ("entropy",)
+    before = {k: v.clone() for k, v in wm.state_dict().items()}
+    replay = SequenceReplay(200, wm.image_shape, wm.vector_dim, wm.action_dim, seed=0)
+    batch = random_sequence_batch(1, 200, wm.image_shape, wm.vector_dim, wm.action_dim, seed=0)
+    replay.add_batch(**{k: v[0].numpy() for k, v in batch.as_dict().items()})
+    probe = random_sequence_batch(4, 16, wm.image_shape, wm.vector_dim, wm.action_dim, seed=1)
+
+    record = signal_error.fit_uncertainty_heads(agent, replay, prior_heads=3, steps=0, window=20, seed=0)
+    assert record["fitted"] == ["prior_heads", "kl_head"] and record["prior_heads"] == 3
+    assert wm.available_signals() == ("entropy", "disagreement", "kl_head")
+    torch.manual_seed(0)
+    start = wm.loss(probe, sample=False)[2]
+    # the fit's own record and a second call: the heads exist now, nothing more is fitted
+    wm.rssm.prior_ensemble, wm.rssm.kl_head = None, None
+    record = signal_error.fit_uncertainty_heads(agent, replay, prior_heads=3, steps=300, batch_rows=256, window=20,
+                                                lr=3e-3, seed=0)
+    assert record["loss_end"]["prior_heads"] < record["loss_start"]["prior_heads"]
+    assert record["loss_end"]["kl_head"] < record["loss_start"]["kl_head"]
+    torch.manual_seed(0)
+    end = wm.loss(probe, sample=False)[2]
+    assert end["prior_heads_loss"] < start["prior_heads_loss"] and end["kl_head_loss"] < start["kl_head_loss"]
+    for k, v in before.items():
+        assert torch.equal(wm.state_dict()[k], v), k
+    assert signal_error.fit_uncertainty_heads(agent, replay, prior_heads=3, steps=5)["fitted"] == []
+
+
+def test_cli_fits_heads_on_a_run_without_them(tmp_path):
+    import dreamer_sac
+    from dreamer_sac.replay import SequenceReplay
+
+    run = make_untrained_run(tmp_path / "run")
+    wm = dreamer_sac.load(run, device="cpu").agent.world_model
+    replay = SequenceReplay(120, wm.image_shape, wm.vector_dim, wm.action_dim, seed=0)
+    batch = random_sequence_batch(1, 120, wm.image_shape, wm.vector_dim, wm.action_dim, seed=0)
+    replay.add_batch(**{k: v[0].numpy() for k, v in batch.as_dict().items()})
+    replay.save(run / "replay")
+    out = tmp_path / "s.json"
+    assert signal_error.main(["--run", str(run), "--out", str(out), "--horizon", "2", "--trajectories", "6",
+                              "--context", "2", "--fit-heads", "2", "--fit-steps", "3"]) == 0
+    result = json.loads(out.read_text())
+    assert result["signals"] == ["entropy", "disagreement", "kl_head"]
+    assert result["heads_fitted_post_hoc"]["fitted"] == ["prior_heads", "kl_head"]
+    assert result["heads_fitted_post_hoc"]["steps"] == 3
+    with pytest.raises(SystemExit):
+        signal_error.main(["--run", str(run), "--out", str(out), "--fit-heads", "1"])

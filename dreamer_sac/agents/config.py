@@ -100,7 +100,9 @@ class DreamerSACConfig:
         metadata={"help": "horizon_mode='adaptive': the signal u_k of state s_k: 'entropy' = H[p(z_k | h_k)] of the "
                           "prior (free); 'disagreement' = mean pairwise Jensen-Shannon divergence of the "
                           "world_model.prior_heads >= 2 extra priors; 'kl_head' = the predicted KL(q || p) of "
-                          "world_model.kl_head.",
+                          "world_model.kl_head. Measured on trained cpu-preset runs (docs/adaptive_horizon.md): "
+                          "kl_head and disagreement predict the reward error (rho ~0.5), entropy is anti-correlated "
+                          "(rho ~ -0.3); the default needs no head, the recommended is kl_head.",
                   "choices": ("entropy", "disagreement", "kl_head")})
     threshold_quantile: float = field(
         default=0.9,

@@ -30,10 +30,13 @@ from dreamer_sac.agents import registry
 from dreamer_sac.config import ConfigError, parse_set_args
 from dreamer_sac.experiments import paper_numbers
 from dreamer_sac.experiments.imagination import rollout
+from dreamer_sac.experiments.stats import paired_ci
 from dreamer_sac.utils.atomic import atomic_write_json
 from dreamer_sac.utils.rundir import RunDir
 
 BIAS_FILE = "bias.json"
+RARE_NEGATIVE = -10.0  # a reward below this is a terminal penalty (collision, out of road: -40)
+HISTOGRAM_WINDOWS = 512  # the per-window reward lists kept in bias.json (the paper's 512)
 
 
 def _cosine(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -83,8 +86,9 @@ def analyze_model_bias(agent_or_world_model, replay, num_trajectories: int = pap
     Returns a JSON-able dict; every per-depth entry is a list of length H + 1 (index = depth):
     ``cosine_deter`` / ``cosine_feature`` (mean over trajectories, and ``*_std``),
     ``reward_mae`` (mean |r_pred - r_real|, and ``reward_mae_std``), ``reward_real_mean/std``,
-    ``reward_pred_mean/std``, and ``reward_real`` / ``reward_pred``: per depth the list of every
-    trajectory's reward (for histograms).
+    ``reward_pred_mean/std``, ``reward_real`` / ``reward_pred``: per depth the list of the first
+    :data:`HISTOGRAM_WINDOWS` trajectories' rewards (for histograms), and ``tests``
+    (:func:`bias_tests`: the per-window differences claim 6 is judged on, with intervals).
     """
     wm = getattr(agent_or_world_model, "world_model", agent_or_world_model)
     for name in ("observe", "imagine_step", "feature", "reward"):
@@ -137,10 +141,52 @@ def analyze_model_bias(agent_or_world_model, replay, num_trajectories: int = pap
         "reward_mae": _col(err.mean(0)), "reward_mae_std": _col(err.std(0)),
         "reward_real_mean": _col(rr.mean(0)), "reward_real_std": _col(rr.std(0)),
         "reward_pred_mean": _col(rp.mean(0)), "reward_pred_std": _col(rp.std(0)),
-        "reward_real": [_col(rr[:, k], 6) for k in range(horizon + 1)],
-        "reward_pred": [_col(rp[:, k], 6) for k in range(horizon + 1)],
+        "reward_real": [_col(rr[:HISTOGRAM_WINDOWS, k], 6) for k in range(horizon + 1)],
+        "reward_pred": [_col(rp[:HISTOGRAM_WINDOWS, k], 6) for k in range(horizon + 1)],
+        "histogram_windows": int(min(n, HISTOGRAM_WINDOWS)),
+        "tests": bias_tests(ch, cf, err, rr, rp),
     }
     return result
+
+
+def _ci(values: np.ndarray) -> Dict[str, Any]:
+    mean, low, high = paired_ci(values, n=10_000, seed=0)
+    return {"mean": _col([mean])[0], "low": _col([low])[0], "high": _col([high])[0], "n": int(np.isfinite(values).sum())}
+
+
+def bias_tests(cos_deter: np.ndarray, cos_feature: np.ndarray, reward_error: np.ndarray, reward_real: np.ndarray,
+               reward_pred: np.ndarray, rare: float = RARE_NEGATIVE) -> Dict[str, Any]:
+    """The numbers the reproduction's claim 6 is judged on (results/reproduction/plan.md), each a
+    mean over windows with a 95% bootstrap interval (windows resampled, 10,000 times, seed 0).
+
+    Inputs are (windows, H + 1) arrays, column = depth. With d1 = depth 1 and dH = the last depth:
+
+    - ``cosine_deter_change`` / ``cosine_feature_change``: per window cos[dH] - cos[d1] (the
+      similarity falls with depth when the interval lies below 0);
+    - ``reward_mae_change``: per window |err|[dH] - |err|[d1] (grows when above 0);
+    - ``rare_negative_share_diff``: per window 1[r_pred[dH] < rare] - 1[r_real[dH] < rare]: the
+      predicted distribution gives rare negative rewards more mass than the real one when above 0
+      (depth H only: a window lies inside one episode, so a real terminal row can only be its last);
+      with ``rare_negative_pred_share`` / ``rare_negative_real_share`` beside it;
+    - ``rare_negative_pred_minus_real``: r_pred - r_real on the rows whose real reward is below
+      ``rare`` (any depth), reported without a verdict.
+    """
+    last = cos_deter.shape[1] - 1
+    if last < 1:
+        raise ValueError("the bias tests need a horizon of at least 1")
+    pred_rare = (reward_pred[:, last] < rare).astype(np.float64)
+    real_rare = (reward_real[:, last] < rare).astype(np.float64)
+    rare_rows = reward_real < rare
+    return {
+        "depths": [1, int(last)], "rare_threshold": float(rare),
+        "cosine_deter_change": _ci(cos_deter[:, last] - cos_deter[:, 1]),
+        "cosine_feature_change": _ci(cos_feature[:, last] - cos_feature[:, 1]),
+        "reward_mae_change": _ci(reward_error[:, last] - reward_error[:, 1]),
+        "rare_negative_share_diff": _ci(pred_rare - real_rare),
+        "rare_negative_pred_share": float(pred_rare.mean()), "rare_negative_real_share": float(real_rare.mean()),
+        "rare_negative_real_rows": int(rare_rows.sum()),
+        "rare_negative_pred_minus_real": _ci((reward_pred - reward_real)[rare_rows]),
+    }
 
 
 def _col(values: np.ndarray, digits: Optional[int] = None) -> List[Optional[float]]:
@@ -230,6 +276,12 @@ def main(args) -> int:
     for k in result["depth"]:
         print(f"{k:5d}  {_fmt(result['cosine_deter'][k])}  {_fmt(result['cosine_feature'][k])}     "
               f"{_fmt(result['reward_mae'][k])}")
+    tests = result["tests"]
+    print(f"per window, mean [95% interval]: depth {tests['depths'][1]} minus depth 1, and at depth {tests['depths'][1]} "
+          f"the predicted minus the real share of rewards below {tests['rare_threshold']:g}")
+    for key in ("cosine_feature_change", "cosine_deter_change", "reward_mae_change", "rare_negative_share_diff"):
+        v = tests[key]
+        print(f"  {key:26s} {_fmt(v['mean'])} [{_fmt(v['low'])}, {_fmt(v['high'])}] over {v['n']} windows")
     print(f"wrote {out_dir / BIAS_FILE} and {', '.join(str(f) for f in figures)}")
     return 0
 

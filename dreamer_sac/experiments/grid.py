@@ -144,6 +144,27 @@ GRIDS: Dict[str, GridSpec] = {
     ),
     "ablation": GridSpec("ablation", _ablation_cells(), ("test", "fresh"), "Table 3: ablations A1-A8"),
 }
+
+# the adaptive horizon (docs/adaptive_horizon.md): its signal, chosen by results/adaptive_horizon/plan.md's
+# rule, and the heads each signal needs trained along
+ADAPTIVE_SIGNAL = "kl_head"  # the plan's rule on the compare runs of seeds 10, 11 (results/adaptive_horizon/summary.json)
+SIGNAL_HEADS: Dict[str, Dict[str, Any]] = {"entropy": {}, "kl_head": {"world_model.kl_head": True},
+                                           "disagreement": {"world_model.prior_heads": 5}}
+
+
+def adaptive_horizon_cells(signal: str = ADAPTIVE_SIGNAL, max_horizon: int = 15) -> Tuple[Cell, ...]:
+    """adaptive<H_max> (stop where the signal crosses its threshold) and fixed<H_max>; fixed H = 5
+    is the compare grid's Dreamer-SAC."""
+    adaptive = {"dreamer_sac.horizon_mode": "adaptive", "dreamer_sac.max_horizon": max_horizon,
+                "dreamer_sac.uncertainty": signal, **SIGNAL_HEADS[signal]}
+    return (Cell(f"adaptive{max_horizon}", "dreamer-sac", adaptive, f"adaptive, H_max={max_horizon}, {signal}"),
+            Cell(f"fixed{max_horizon}", "dreamer-sac", {"dreamer_sac.horizon": max_horizon}, f"H={max_horizon}"))
+
+
+GRIDS["adaptive_horizon"] = GridSpec(
+    "adaptive_horizon", adaptive_horizon_cells(), ("test", "long", "fresh"),
+    "Beyond the paper: an imagination horizon that adapts to the world model's uncertainty, against fixed H = 15 "
+    "(fixed H = 5 is the compare grid's Dreamer-SAC)")
 EXPERIMENTS = tuple(GRIDS) + ("bias",)
 
 
@@ -262,7 +283,9 @@ def _check_existing_run(run_dir: Path, cell: Cell, preset: str) -> None:
 
 # ----------------------------------------------------------------------------- entry points
 def run_grid(name: str, out_dir, opts: GridOptions, runner: Optional[CommandRunner] = None) -> Dict[str, Any]:
-    """Run (or continue) grid ``name`` under ``out_dir``; returns the final grid.json content."""
+    """Run (or continue) grid ``name`` under ``out_dir``; returns the final grid.json content and,
+    as ``planned``, the keys of the runs this invocation planned (the others' records are kept from
+    the previous grid.json)."""
     from dreamer_sac.utils.machine import machine_description
 
     if name not in GRIDS:
@@ -287,7 +310,14 @@ def run_grid(name: str, out_dir, opts: GridOptions, runner: Optional[CommandRunn
         "cells": [{"name": c.name, "algo": c.algo, "overrides": dict(c.overrides), "label": c.label} for c in cells],
         "started": time.time(),
     }
-    state = GridState(out_dir / GRID_FILE, header, tasks)
+    if previous:  # a grid continued with other cells or seeds keeps the records of the runs it does not plan
+        header["seeds"] = sorted(set(header["seeds"]) | {int(s) for s in previous.get("seeds") or []})
+        names = {c["name"] for c in header["cells"]}
+        order = {c.name: i for i, c in enumerate(spec.cells)}  # the grid's own order of cells
+        header["cells"] = sorted([c for c in previous.get("cells") or [] if c.get("name") not in names] + header["cells"],
+                                 key=lambda c: order.get(c.get("name"), len(order)))
+        header["started"] = previous.get("started", header["started"])
+    state = GridState(out_dir / GRID_FILE, header, tasks, kept=(previous or {}).get("runs"))
     todo = [t for t in tasks if t.action != "skip"]
     print(f"[experiment] {name} ({opts.preset}, {len(cells)} cells x seeds {header['seeds']}) in {out_dir}: "
           f"{len(tasks) - len(todo)} finished, {len(todo)} to run", flush=True)
@@ -303,7 +333,7 @@ def run_grid(name: str, out_dir, opts: GridOptions, runner: Optional[CommandRunn
         state.write()
         raise
     print(f"[experiment] {name}: {state.counts()}; next: dreamer-sac report {out_dir}", flush=True)
-    return state.data
+    return dict(state.data, planned=[t.key for t in tasks])
 
 
 def options_from_args(args) -> GridOptions:
@@ -321,4 +351,4 @@ def main(args) -> int:
 
         return bias.main(args)
     data = run_grid(args.name, args.out, options_from_args(args))
-    return 1 if any(r["status"] == "failed" for r in data["runs"].values()) else 0
+    return 1 if any(data["runs"][k]["status"] == "failed" for k in data["planned"]) else 0

@@ -94,11 +94,15 @@ def execute_task(task: RunTask, runner: Optional[CommandRunner] = None) -> Dict[
 class GridState:
     """``DIR/grid.json``, rewritten atomically on every change (thread-safe)."""
 
-    def __init__(self, path: Path, header: Dict[str, Any], tasks: Sequence[RunTask]):
+    def __init__(self, path: Path, header: Dict[str, Any], tasks: Sequence[RunTask],
+                 kept: Optional[Dict[str, Dict[str, Any]]] = None):
+        """``kept``: the previous grid.json's run records; those of runs not among ``tasks`` (other
+        cells or seeds than this invocation plans) stay as they were."""
         self.path = path
         self.lock = threading.Lock()
         self.data: Dict[str, Any] = dict(header)
-        self.data["runs"] = {}
+        planned = {t.key for t in tasks}
+        self.data["runs"] = {k: v for k, v in (kept or {}).items() if k not in planned}
         for t in tasks:
             self.data["runs"][t.key] = {
                 "cell": t.cell, "seed": t.seed, "dir": t.key, "action": t.action,

@@ -85,6 +85,7 @@ class Report:
         self.parts: List[str] = []
         self.skipped: List[str] = []
         self.figures: List[Path] = []
+        self.claim_results: Optional[List[dict]] = None
 
     # helpers
     def add(self, text: str) -> None:
@@ -366,9 +367,20 @@ class Report:
             order += g.cell_order
         return order
 
+    def claims(self) -> None:
+        """The paper's claims first, with verdicts, when the logs hold a reproduction grid or a bias analysis."""
+        from dreamer_sac.experiments.claims import CLAIMS_FILE, claims_markdown, evaluate_claims
+
+        if not (any(r.experiment in ("compare", "horizon", "ablation") for r in self.logs.runs) or self.logs.biases):
+            return
+        self.claim_results = evaluate_claims(self.logs)
+        self.add("## The paper's claims")
+        self.add(claims_markdown(self.claim_results))
+        self.add(f"Machine-readable: [{CLAIMS_FILE}]({CLAIMS_FILE}).")
+
     def render(self) -> str:
         self.header()
-        for section in (self.runs_table, self.training_curves, self.evaluations, self.table2, self.horizon,
+        for section in (self.claims, self.runs_table, self.training_curves, self.evaluations, self.table2, self.horizon,
                         self.adaptive_horizon, self.table3, self.bias, self.gifs):
             section()
         if self.skipped:
@@ -400,6 +412,11 @@ def write_report(directory) -> Tuple[Path, List[Path]]:
     report = Report(collect(root))
     text = report.render()
     path = root / REPORT_FILE
+    if report.claim_results is not None:
+        from dreamer_sac.experiments.claims import CLAIMS_FILE
+        from dreamer_sac.utils.atomic import atomic_write_json
+
+        atomic_write_json(root / CLAIMS_FILE, report.claim_results)
     atomic_write_text(path, text)
     return path, report.figures
 

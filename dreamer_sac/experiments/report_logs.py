@@ -93,6 +93,11 @@ class RunLog:
                 return float(values[-1])
         return float("nan")
 
+    def eval_value(self, label: str, key: str) -> Optional[float]:
+        """``summary[key]`` of ``eval_<label>.json`` as a float; None if absent or not finite."""
+        value = ((self.evals.get(label) or {}).get("summary") or {}).get(key)
+        return None if value is None or not np.isfinite(float(value)) else float(value)
+
     def late_mean(self, key: str, fraction: float = LAST_FRACTION) -> float:
         """Mean of a metric over the last ``fraction`` of training (the last line if none falls there)."""
         steps, values = self.series(key)

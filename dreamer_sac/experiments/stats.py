@@ -4,6 +4,9 @@ different seeds brought onto one step grid so they can be averaged point by poin
     mean, low, high = bootstrap_ci([371.0, 362.5, 380.1])        # 95% CI of the mean over seeds
     grid, ys = common_grid([(steps0, ret0), (steps1, ret1)])      # ys: (seeds, points)
     mean, low, high = bootstrap_ci(ys)                            # one interval per grid point
+    diff, low, high = diff_ci(a, b)            # mean(b) - mean(a), seeds resampled within each arm
+    mean, low, high = paired_ci(x - y)         # mean of paired differences, units resampled
+    rho = spearman(x, y); p = permutation_p(x, y)                 # rank correlation, its p-value
 """
 
 from __future__ import annotations
@@ -123,3 +126,79 @@ def finite_or_nan(value: Optional[float]) -> float:
         return float(value)
     except (TypeError, ValueError):
         return float("nan")
+
+
+def diff_ci(a, b, n: int = 4000, seed: int = 0, confidence: float = 0.95) -> Tuple[float, float, float]:
+    """``mean(b) - mean(a)`` and a percentile-bootstrap interval of it: each arm's seeds are
+    resampled with replacement within the arm, ``n`` times (arm ``a`` first, from one generator
+    seeded ``seed``). One value per arm gives a zero-width interval."""
+    a, b = np.asarray(a, dtype=np.float64).reshape(-1), np.asarray(b, dtype=np.float64).reshape(-1)
+    if a.size == 0 or b.size == 0:
+        raise ValueError(f"diff_ci needs a value in each arm, got {a.size} and {b.size}")
+    rng = np.random.default_rng(seed)
+    ia = rng.integers(0, len(a), (n, len(a)))
+    ib = rng.integers(0, len(b), (n, len(b)))
+    boot = b[ib].mean(1) - a[ia].mean(1)
+    alpha = (1.0 - confidence) / 2.0
+    low, high = np.quantile(boot, [alpha, 1.0 - alpha])
+    return float(b.mean() - a.mean()), float(low), float(high)
+
+
+def paired_ci(differences, n: int = 10_000, seed: int = 0, confidence: float = 0.95) -> Tuple[float, float, float]:
+    """Mean of per-unit (paired) differences and its percentile-bootstrap interval, units
+    resampled with replacement (non-finite units dropped). Returns NaNs when none is finite."""
+    d = np.asarray(differences, dtype=np.float64).reshape(-1)
+    d = d[np.isfinite(d)]
+    if d.size == 0:
+        return float("nan"), float("nan"), float("nan")
+    idx = np.random.default_rng(seed).integers(0, d.size, size=(n, d.size))
+    boot = d[idx].mean(1)
+    alpha = (1.0 - confidence) / 2.0
+    low, high = np.quantile(boot, [alpha, 1.0 - alpha])
+    if d.min() == d.max():
+        low = high = float(d[0])
+    return float(d.mean()), float(low), float(high)
+
+
+def average_ranks(x) -> np.ndarray:
+    """Ranks 0..n-1 of ``x`` with ties sharing their mean rank (the ranks Spearman's rho uses)."""
+    x = np.asarray(x, dtype=np.float64).reshape(-1)
+    order = np.argsort(x, kind="mergesort")
+    xs = x[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(xs)) + 1]
+    ends = np.r_[starts[1:], xs.size]
+    ranks = np.empty(xs.size)
+    ranks[order] = np.repeat((starts + ends - 1) / 2.0, ends - starts)
+    return ranks
+
+
+def spearman(x, y) -> Optional[float]:
+    """Spearman's rank correlation (Pearson's r of the average ranks); None when it is undefined
+    (fewer than 3 finite pairs, or a constant side)."""
+    x, y = np.asarray(x, dtype=np.float64).reshape(-1), np.asarray(y, dtype=np.float64).reshape(-1)
+    ok = np.isfinite(x) & np.isfinite(y)
+    if ok.sum() < 3:
+        return None
+    rx, ry = average_ranks(x[ok]), average_ranks(y[ok])
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    denom = np.sqrt((rx * rx).sum() * (ry * ry).sum())
+    return None if denom == 0 else float((rx * ry).sum() / denom)
+
+
+def permutation_p(x, y, n: int = 10_000, seed: int = 0) -> Optional[float]:
+    """Two-sided permutation p-value of Spearman's rho: the share of ``n`` random permutations of
+    ``x`` over the pairs whose |rho| reaches the observed |rho| (with the observed one counted, so
+    p >= 1/(n+1)). None when rho is undefined."""
+    x, y = np.asarray(x, dtype=np.float64).reshape(-1), np.asarray(y, dtype=np.float64).reshape(-1)
+    ok = np.isfinite(x) & np.isfinite(y)
+    rho = spearman(x[ok], y[ok])
+    if rho is None:
+        return None
+    rx, ry = average_ranks(x[ok]), average_ranks(y[ok])
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    denom = np.sqrt((rx * rx).sum() * (ry * ry).sum())
+    rng = np.random.default_rng(seed)
+    perms = np.argsort(rng.random((n, rx.size)), axis=1)  # n independent permutations of the pairs
+    rhos = (rx[perms] * ry).sum(1) / denom
+    hits = int((np.abs(rhos) >= abs(rho) - 1e-12).sum())
+    return (hits + 1) / (n + 1)

@@ -9,6 +9,10 @@ is the real one and nothing is learned.
     python benchmarks/iteration.py --sheeprl --out benchmarks/results/iteration_64.json
     # the paper's size (84x84); SheepRL rejects 84x84, so ours only
     python benchmarks/iteration.py --image-size 84 --out benchmarks/results/iteration_84.json
+    # the DreamerV3 baseline's iteration against Dreamer-SAC's on one world model, at the reproduction's
+    # cpu task (48x48, B 16 x T 16; the baseline side runs its own actor-critic, H 15)
+    python benchmarks/iteration.py --preset cpu --image-size 48 --seq 16 --ab-algo dreamerv3
+        --out benchmarks/results/iteration_dreamerv3_cpu.json                                        # (one line)
     # scaling of the iteration with the horizon H and the batch size B
     python benchmarks/iteration.py --scaling --out benchmarks/results/scaling_64.json
     # float32 vs bf16 mixed precision (issue 15) at the cpu and the paper sizes, fresh processes A B A B
@@ -249,9 +253,11 @@ def fill_replay(replay, rows: int, seed: int = 0, episode_len: int = 200):
     )
 
 
-def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), device: str = "cpu"):
-    """(agent, step, info, replay): Dreamer-SAC at ``preset`` + ``sets``, one timed iteration
-    ``step()`` on ``replay`` (3,000 random rows, :func:`fill_replay`), and the JSON-able ``info``."""
+def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), device: str = "cpu",
+               algo: str = "dreamer-sac"):
+    """(agent, step, info, replay): ``algo`` (Dreamer-SAC, or the DreamerV3 baseline on the same world
+    model) at ``preset`` + ``sets``, one timed iteration ``step()`` on ``replay`` (3,000 random rows,
+    :func:`fill_replay`), and the JSON-able ``info``."""
     import torch
 
     from dreamer_sac.agents import make_agent
@@ -261,7 +267,7 @@ def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), devi
 
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
-    cfg = resolve("dreamer-sac", preset, list(sets), seed=seed, device=device)
+    cfg = resolve(algo, preset, list(sets), seed=seed, device=device)
     agent = make_agent(cfg, torch.device(device))
     for v in variants:
         VARIANTS[v](agent)
@@ -276,19 +282,24 @@ def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), devi
         total = time.perf_counter() - t0
         out = {"full": total}
         out.update(timing.pop())  # the agent's phases (dreamer_sac.utils.timing)
-        out["rows_real"], out["rows_imagined"] = m["sac/real_rows"], m["sac/imagined_rows"]
+        if algo == "dreamer-sac":
+            out["rows_real"], out["rows_imagined"] = m["sac/real_rows"], m["sac/imagined_rows"]
+        else:  # DreamerV3: imagination only, H rows from each of the B*T starts
+            out["rows_real"], out["rows_imagined"] = 0.0, float(horizon * cfg.train.batch_size * cfg.train.seq_len)
         return out
 
+    horizon = cfg.dreamer_sac.horizon if algo == "dreamer-sac" else cfg.dreamerv3.horizon
+    wm_params = {id(p) for p in agent.world_model.parameters()}
     counts = {"world_model": sum(p.numel() for p in agent.world_model.parameters() if p.requires_grad),
-              "sac": sum(p.numel() for p in agent.sac.parameters() if p.requires_grad)}
-    counts["total"] = counts["world_model"] + counts["sac"]
+              "actor_critic": sum(p.numel() for p in agent.parameters() if p.requires_grad and id(p) not in wm_params)}
+    counts["total"] = counts["world_model"] + counts["actor_critic"]
     import dreamer_sac
 
     info = {"package": str(Path(dreamer_sac.__file__).parent), "device": device, "precision": agent.precision,
             "precision_requested": cfg.train.precision,
             "device_name": torch.cuda.get_device_name(0) if agent.device.type == "cuda" else "cpu", "preset": preset, "sets": list(sets), "threads": torch.get_num_threads(), "params": counts, "variants": list(variants),
             "image_shape": list(env.image_shape), "vector_dim": env.vector_dim, "batch": cfg.train.batch_size,
-            "seq": cfg.train.seq_len, "horizon": cfg.dreamer_sac.horizon, "decoder_proj": cfg.world_model.decoder_proj}
+            "seq": cfg.train.seq_len, "algo": algo, "horizon": horizon, "decoder_proj": cfg.world_model.decoder_proj}
     return agent, step, info, replay
 
 
@@ -366,8 +377,8 @@ def worker_env(threads, root=ROOT):
     return env
 
 
-def our_cmd(args, sets, variants=()):
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--serve-ours", "--preset", args.preset,
+def our_cmd(args, sets, variants=(), algo=None):
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--serve-ours", "--algo", algo or args.algo, "--preset", args.preset,
            "--threads", str(args.threads), "--warmup", str(args.warmup)]
     for v in variants:
         cmd += ["--variant", v]
@@ -491,11 +502,11 @@ def compare(args):
         return compare_precision(args)
     sets = base_sets(args)
     specs = [("ours", our_cmd(args, sets, args.variant or []), worker_env(args.threads))]
-    baseline = bool(args.baseline_root or args.ab or args.ab_env or args.ab_set)
+    baseline = bool(args.baseline_root or args.ab or args.ab_env or args.ab_set or args.ab_algo)
     if baseline:  # the same benchmark on another copy of the package, with an idea applied or another config
         env = worker_env(args.threads, args.baseline_root or ROOT)
         env.update(kv.split("=", 1) for kv in args.ab_env or [])
-        specs.append(("baseline", our_cmd(args, sets + list(args.ab_set or []), args.ab or []), env))
+        specs.append(("baseline", our_cmd(args, sets + list(args.ab_set or []), args.ab or [], args.ab_algo), env))
     sh_specs = sheeprl_specs(args, ensure_bench_env(), single_name="sheeprl") if args.sheeprl else []
     specs += sh_specs
     errors = {}
@@ -676,6 +687,10 @@ def scaling(args):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--algo", default="dreamer-sac", choices=("dreamer-sac", "dreamerv3"),
+                    help="whose iteration 'ours' times: Dreamer-SAC, or the DreamerV3 baseline on the same world model")
+    ap.add_argument("--ab-algo", choices=("dreamer-sac", "dreamerv3"),
+                    help="the 'baseline' side's algorithm (default --algo), e.g. DreamerV3 against Dreamer-SAC")
     ap.add_argument("--preset", default="paper", help="our preset (default paper: the paper's network sizes)")
     ap.add_argument("--image-size", type=int, default=64)
     ap.add_argument("--channels", type=int, choices=(3, 5),
@@ -725,11 +740,15 @@ def main(argv=None):
 
     if args.serve_ours:
         _, step, info, _ = build_ours(args.preset, args.set or [], args.threads, variants=args.variant or [],
-                                      device=args.device)
+                                      device=args.device, algo=args.algo)
         serve(step, info, args.warmup)
         return
     ab_given = [flag for flag, v in (("--ab", args.ab), ("--ab-set", args.ab_set), ("--ab-env", args.ab_env),
-                                     ("--baseline-root", args.baseline_root)) if v]
+                                     ("--ab-algo", args.ab_algo), ("--baseline-root", args.baseline_root)) if v]
+    if args.scaling and args.algo != "dreamer-sac":
+        ap.error(f"--scaling varies dreamer_sac.horizon: only with --algo dreamer-sac, not {args.algo}")
+    if args.sheeprl and "dreamerv3" in (args.algo, args.ab_algo):
+        ap.error("--sheeprl: SheepRL's side is timed against Dreamer-SAC's iteration; leave --algo / --ab-algo out")
     if ab_given and (args.scaling or args.precision == "both"):
         ap.error(f"{', '.join(ab_given)}: only for the A/B comparison, not with "
                  + ("--scaling" if args.scaling else "--precision both"))
@@ -738,7 +757,7 @@ def main(argv=None):
         from dreamer_sac.presets import resolve
 
         try:  # the baseline side's own config, as compare() builds it
-            resolve("dreamer-sac", args.preset, base_sets(args) + list(args.ab_set))
+            resolve(args.ab_algo or args.algo, args.preset, base_sets(args) + list(args.ab_set))
         except ConfigError as e:
             ap.error(f"--ab-set {' '.join(args.ab_set)}: {e}")
     load = load_average()

@@ -50,8 +50,36 @@ def test_iteration_benchmark_ab_set_gives_the_baseline_side_its_own_config(tmp_p
     assert not any(s.startswith("world_model.decoder_depth") for s in ours["info"]["sets"])
     # the debug preset's decoder mirrors cnn_depth 4; at depth 2 it has fewer parameters
     assert base["info"]["params"]["world_model"] < ours["info"]["params"]["world_model"]
-    assert base["info"]["params"]["sac"] == ours["info"]["params"]["sac"]
+    assert base["info"]["params"]["actor_critic"] == ours["info"]["params"]["actor_critic"]
     assert d["ratios"]["ours_over_baseline_median"] == pytest.approx(ours["full"]["median"] / base["full"]["median"])
+
+
+@pytest.mark.long
+def test_iteration_benchmark_times_dreamerv3_against_dreamer_sac_on_one_world_model(tmp_path):
+    """--ab-algo dreamerv3: the baseline side is the DreamerV3 baseline (same world model, its own
+    actor-critic and horizon), alternating with Dreamer-SAC; its rows are imagined only."""
+    d = run_iteration(tmp_path, "--ab-algo", "dreamerv3", "--set", "dreamerv3.horizon=3")
+    ours, base = d["sides"]["ours"], d["sides"]["baseline"]
+    assert ours["info"]["algo"] == "dreamer-sac" and base["info"]["algo"] == "dreamerv3"
+    assert ours["info"]["horizon"] == 2 and base["info"]["horizon"] == 3
+    assert base["info"]["params"]["world_model"] == ours["info"]["params"]["world_model"]
+    assert base["info"]["params"]["actor_critic"] != ours["info"]["params"]["actor_critic"]
+    assert base["rows"] == {"real": 0.0, "imagined": 3.0 * 2 * 4}  # H x B x T starts
+    assert ours["rows"]["real"] > 0
+    for phase in ("world_model", "imagination", "critic", "actor"):
+        assert base[phase]["median"] > 0
+
+
+def test_iteration_benchmark_rejects_dreamerv3_where_it_has_no_meaning(capsys):
+    sys.path.insert(0, str(BENCH))
+    import iteration
+
+    with pytest.raises(SystemExit):
+        iteration.main(["--preset", "debug", "--scaling", "--algo", "dreamerv3"])
+    assert "--scaling varies dreamer_sac.horizon: only with --algo dreamer-sac" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        iteration.main(["--preset", "debug", "--sheeprl", "--ab-algo", "dreamerv3"])
+    assert "--sheeprl: SheepRL's side is timed against Dreamer-SAC's iteration" in capsys.readouterr().err
 
 
 def test_iteration_benchmark_rejects_a_bad_ab_set_before_starting_workers(capsys):

@@ -13,6 +13,9 @@ is the real one and nothing is learned.
     # cpu task (48x48, B 16 x T 16; the baseline side runs its own actor-critic, H 15)
     python benchmarks/iteration.py --preset cpu --image-size 48 --seq 16 --ab-algo dreamerv3
         --out benchmarks/results/iteration_dreamerv3_cpu.json                                        # (one line)
+    # two trained runs, each with its own config, newest checkpoint and saved replay (e.g. the horizons
+    # an adaptive run has learned to use, against a fixed-horizon run), alternating
+    python benchmarks/iteration.py --threads 2 --run RUN_A --ab-run RUN_B --out iteration_runs.json
     # scaling of the iteration with the horizon H and the batch size B
     python benchmarks/iteration.py --scaling --out benchmarks/results/scaling_64.json
     # float32 vs bf16 mixed precision (issue 15) at the cpu and the paper sizes, fresh processes A B A B
@@ -254,10 +257,15 @@ def fill_replay(replay, rows: int, seed: int = 0, episode_len: int = 200):
 
 
 def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), device: str = "cpu",
-               algo: str = "dreamer-sac"):
+               algo: str = "dreamer-sac", run=None):
     """(agent, step, info, replay): ``algo`` (Dreamer-SAC, or the DreamerV3 baseline on the same world
     model) at ``preset`` + ``sets``, one timed iteration ``step()`` on ``replay`` (3,000 random rows,
-    :func:`fill_replay`), and the JSON-able ``info``."""
+    :func:`fill_replay`), and the JSON-able ``info``.
+
+    ``run``: a trained run's directory instead (its config, newest checkpoint and saved replay;
+    ``preset``, ``sets`` and ``algo`` are then the run's own): the iteration as that run trains,
+    e.g. with the horizons an adaptive run has learned to use. Its Adam moments are not in the
+    checkpoint, so the warm-up iterations rebuild them before anything is timed."""
     import torch
 
     from dreamer_sac.agents import make_agent
@@ -267,13 +275,23 @@ def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), devi
 
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
-    cfg = resolve(algo, preset, list(sets), seed=seed, device=device)
-    agent = make_agent(cfg, torch.device(device))
+    if run is not None:
+        from dreamer_sac.experiments.bias import load_replay
+        from dreamer_sac.training.run import load_agent
+
+        cfg, agent, trained_step, run_dir = load_agent(run, device=device)
+        agent.train()
+        algo, preset, sets = cfg.algo, cfg.preset, []
+        replay = load_replay(run_dir)
+    else:
+        cfg = resolve(algo, preset, list(sets), seed=seed, device=device)
+        agent = make_agent(cfg, torch.device(device))
     for v in variants:
         VARIANTS[v](agent)
     env = cfg.env
-    replay = SequenceReplay(3000, env.image_shape, env.vector_dim, env.action_dim, seed=seed)
-    fill_replay(replay, 3000, seed)
+    if run is None:
+        replay = SequenceReplay(3000, env.image_shape, env.vector_dim, env.action_dim, seed=seed)
+        fill_replay(replay, 3000, seed)
 
     def step():
         timing.clear()
@@ -300,6 +318,9 @@ def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), devi
             "device_name": torch.cuda.get_device_name(0) if agent.device.type == "cuda" else "cpu", "preset": preset, "sets": list(sets), "threads": torch.get_num_threads(), "params": counts, "variants": list(variants),
             "image_shape": list(env.image_shape), "vector_dim": env.vector_dim, "batch": cfg.train.batch_size,
             "seq": cfg.train.seq_len, "algo": algo, "horizon": horizon, "decoder_proj": cfg.world_model.decoder_proj}
+    if run is not None:
+        info.update(run=str(run), trained_step=trained_step, replay_rows=len(replay),
+                    horizon_mode=cfg.dreamer_sac.horizon_mode, max_horizon=cfg.dreamer_sac.max_horizon)
     return agent, step, info, replay
 
 
@@ -377,9 +398,11 @@ def worker_env(threads, root=ROOT):
     return env
 
 
-def our_cmd(args, sets, variants=(), algo=None):
+def our_cmd(args, sets, variants=(), algo=None, run=None):
     cmd = [sys.executable, str(Path(__file__).resolve()), "--serve-ours", "--algo", algo or args.algo, "--preset", args.preset,
            "--threads", str(args.threads), "--warmup", str(args.warmup)]
+    if run is not None:
+        cmd += ["--run", str(run)]
     for v in variants:
         cmd += ["--variant", v]
     cmd += ["--device", args.device]
@@ -501,12 +524,13 @@ def compare(args):
     if args.precision == "both":
         return compare_precision(args)
     sets = base_sets(args)
-    specs = [("ours", our_cmd(args, sets, args.variant or []), worker_env(args.threads))]
-    baseline = bool(args.baseline_root or args.ab or args.ab_env or args.ab_set or args.ab_algo)
+    specs = [("ours", our_cmd(args, sets, args.variant or [], run=args.run), worker_env(args.threads))]
+    baseline = bool(args.baseline_root or args.ab or args.ab_env or args.ab_set or args.ab_algo or args.ab_run)
     if baseline:  # the same benchmark on another copy of the package, with an idea applied or another config
         env = worker_env(args.threads, args.baseline_root or ROOT)
         env.update(kv.split("=", 1) for kv in args.ab_env or [])
-        specs.append(("baseline", our_cmd(args, sets + list(args.ab_set or []), args.ab or [], args.ab_algo), env))
+        specs.append(("baseline", our_cmd(args, sets + list(args.ab_set or []), args.ab or [], args.ab_algo,
+                                          args.ab_run), env))
     sh_specs = sheeprl_specs(args, ensure_bench_env(), single_name="sheeprl") if args.sheeprl else []
     specs += sh_specs
     errors = {}
@@ -691,6 +715,9 @@ def main(argv=None):
                     help="whose iteration 'ours' times: Dreamer-SAC, or the DreamerV3 baseline on the same world model")
     ap.add_argument("--ab-algo", choices=("dreamer-sac", "dreamerv3"),
                     help="the 'baseline' side's algorithm (default --algo), e.g. DreamerV3 against Dreamer-SAC")
+    ap.add_argument("--run", type=Path, help="time this trained run's iteration (its config, newest checkpoint and "
+                    "saved replay) as 'ours' instead of a fresh agent on random rows; --preset/--set/sizes are then the run's")
+    ap.add_argument("--ab-run", type=Path, help="the 'baseline' side: another trained run, alternating with --run")
     ap.add_argument("--preset", default="paper", help="our preset (default paper: the paper's network sizes)")
     ap.add_argument("--image-size", type=int, default=64)
     ap.add_argument("--channels", type=int, choices=(3, 5),
@@ -740,11 +767,26 @@ def main(argv=None):
 
     if args.serve_ours:
         _, step, info, _ = build_ours(args.preset, args.set or [], args.threads, variants=args.variant or [],
-                                      device=args.device, algo=args.algo)
+                                      device=args.device, algo=args.algo, run=args.run)
         serve(step, info, args.warmup)
         return
     ab_given = [flag for flag, v in (("--ab", args.ab), ("--ab-set", args.ab_set), ("--ab-env", args.ab_env),
                                      ("--ab-algo", args.ab_algo), ("--baseline-root", args.baseline_root)) if v]
+    if (args.run or args.ab_run) and not args.serve_ours:
+        runs_given = [r for r in (args.run, args.ab_run) if r is not None]
+        clash = [flag for flag, v in (("--set", args.set), ("--ab-set", args.ab_set), ("--ab-algo", args.ab_algo),
+                                      ("--scaling", args.scaling), ("--sheeprl", args.sheeprl),
+                                      ("--precision both", args.precision == "both")) if v]
+        if clash:
+            ap.error(f"--run/--ab-run: a trained run brings its own config; not with {', '.join(clash)}")
+        if args.ab_run and not args.run:
+            ap.error("--ab-run: give --run too (the two runs alternate)")
+        from dreamer_sac.training.checkpoint import latest_checkpoint
+        from dreamer_sac.utils.rundir import RunDir
+
+        for r in runs_given:
+            if not (RunDir(r).config.exists() and latest_checkpoint(RunDir(r).checkpoints) and RunDir(r).replay.is_dir()):
+                ap.error(f"--run {r}: not a run directory with config.json, a checkpoint and a saved replay/")
     if args.scaling and args.algo != "dreamer-sac":
         ap.error(f"--scaling varies dreamer_sac.horizon: only with --algo dreamer-sac, not {args.algo}")
     if args.sheeprl and "dreamerv3" in (args.algo, args.ab_algo):

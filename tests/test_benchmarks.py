@@ -70,6 +70,60 @@ def test_iteration_benchmark_times_dreamerv3_against_dreamer_sac_on_one_world_mo
         assert base[phase]["median"] > 0
 
 
+def _run_with_replay(path, algo, sets=()):
+    """A run directory (untrained checkpoint) with a saved replay of random rows, as --run reads it."""
+    sys.path.insert(0, str(BENCH))
+    sys.path.insert(0, str(ROOT / "tests"))
+    import iteration
+    from fake_runs import make_untrained_run
+
+    from dreamer_sac.presets import resolve
+    from dreamer_sac.replay import SequenceReplay
+
+    run = make_untrained_run(path, algo=algo, sets=["env.image_size=16", *sets])
+    env = resolve(algo, "debug", ["env.image_size=16", *sets]).env
+    replay = SequenceReplay(600, env.image_shape, env.vector_dim, env.action_dim, seed=0)
+    iteration.fill_replay(replay, 600, 0)
+    replay.save(run / "replay")
+    return run
+
+
+@pytest.mark.long
+def test_iteration_benchmark_times_trained_runs_with_their_own_config_and_replay(tmp_path):
+    """--run / --ab-run: each side is a run directory (checkpoint + saved replay), alternating; the
+    sides' info names the run and its config, e.g. an adaptive horizon against a fixed one."""
+    fixed = _run_with_replay(tmp_path / "fixed", "dreamer-sac", ["dreamer_sac.horizon=2"])
+    adaptive = _run_with_replay(tmp_path / "adaptive", "dreamer-sac",
+                                ["dreamer_sac.horizon_mode=adaptive", "dreamer_sac.max_horizon=3"])
+    d = run_iteration(tmp_path, "--run", str(adaptive), "--ab-run", str(fixed))
+    ours, base = d["sides"]["ours"], d["sides"]["baseline"]
+    assert ours["info"]["run"] == str(adaptive) and base["info"]["run"] == str(fixed)
+    assert ours["info"]["horizon_mode"] == "adaptive" and ours["info"]["max_horizon"] == 3
+    assert base["info"]["horizon_mode"] == "fixed" and base["info"]["horizon"] == 2
+    assert ours["info"]["trained_step"] == base["info"]["trained_step"] == 7 and ours["info"]["replay_rows"] == 600
+    assert ours["info"]["image_shape"][1:] == [16, 16]  # the run's config, not the flags' defaults
+    assert base["rows"]["imagined"] <= 2 * ours["info"]["batch"] * ours["info"]["seq"]
+    assert ours["full"]["median"] > 0 and base["full"]["median"] > 0
+
+
+def test_iteration_benchmark_refuses_a_run_without_checkpoint_or_replay(tmp_path, capsys):
+    sys.path.insert(0, str(BENCH))
+    sys.path.insert(0, str(ROOT / "tests"))
+    import iteration
+    from fake_runs import make_untrained_run
+
+    bare = make_untrained_run(tmp_path / "bare")  # config and checkpoint, no replay/
+    with pytest.raises(SystemExit):
+        iteration.main(["--run", str(bare)])
+    assert f"--run {bare}: not a run directory with config.json, a checkpoint and a saved replay/" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        iteration.main(["--run", str(bare), "--set", "train.batch_size=4"])
+    assert "a trained run brings its own config; not with --set" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        iteration.main(["--ab-run", str(bare)])
+    assert "--ab-run: give --run too" in capsys.readouterr().err
+
+
 def test_iteration_benchmark_rejects_dreamerv3_where_it_has_no_meaning(capsys):
     sys.path.insert(0, str(BENCH))
     import iteration

@@ -77,7 +77,10 @@ def fmt(s):
 def machine():
     import torch
 
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+    from dreamer_sac.utils.machine import machine_description
+
+    return {"description": machine_description(), "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
             "cpu_count": os.cpu_count(), "torch": torch.__version__, "python": platform.python_version()}
 
 

@@ -289,12 +289,12 @@ def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), devi
     else:
         cfg = resolve(algo, preset, list(sets), seed=seed, device=device)
         agent = make_agent(cfg, torch.device(device))
+        replay = SequenceReplay(3000, cfg.env.image_shape, cfg.env.vector_dim, cfg.env.action_dim, seed=seed)
+        fill_replay(replay, 3000, seed)
     for v in variants:
         VARIANTS[v](agent)
     env = cfg.env
-    if run is None:
-        replay = SequenceReplay(3000, env.image_shape, env.vector_dim, env.action_dim, seed=seed)
-        fill_replay(replay, 3000, seed)
+    horizon = cfg.dreamer_sac.horizon if algo == "dreamer-sac" else cfg.dreamerv3.horizon
 
     def step():
         timing.clear()
@@ -309,7 +309,6 @@ def build_ours(preset: str, sets, threads: int, seed: int = 0, variants=(), devi
             out["rows_real"], out["rows_imagined"] = 0.0, float(horizon * cfg.train.batch_size * cfg.train.seq_len)
         return out
 
-    horizon = cfg.dreamer_sac.horizon if algo == "dreamer-sac" else cfg.dreamerv3.horizon
     wm_params = {id(p) for p in agent.world_model.parameters()}
     counts = {"world_model": sum(p.numel() for p in agent.world_model.parameters() if p.requires_grad),
               "actor_critic": sum(p.numel() for p in agent.parameters() if p.requires_grad and id(p) not in wm_params)}
@@ -775,7 +774,7 @@ def main(argv=None):
         return
     ab_given = [flag for flag, v in (("--ab", args.ab), ("--ab-set", args.ab_set), ("--ab-env", args.ab_env),
                                      ("--ab-algo", args.ab_algo), ("--baseline-root", args.baseline_root)) if v]
-    if (args.run or args.ab_run) and not args.serve_ours:
+    if args.run or args.ab_run:
         runs_given = [r for r in (args.run, args.ab_run) if r is not None]
         clash = [flag for flag, v in (("--set", args.set), ("--ab-set", args.ab_set), ("--ab-algo", args.ab_algo),
                                       ("--scaling", args.scaling), ("--sheeprl", args.sheeprl),

@@ -55,7 +55,7 @@ def iteration_table(lines):
     if d:
         p_o, p_s = d["sides"]["ours"]["info"]["params"], d["sides"]["sheeprl"]["info"]["params"]
         lines += ["", f"Trained parameters at 64x64x3: ours {p_o['total']:,} (world model {p_o['world_model']:,}, "
-                      f"SAC {p_o.get('sac', p_o.get('actor_critic', 0)):,}); SheepRL {p_s['total']:,} (world model {p_s['world_model']:,})."]
+                      f"SAC {p_o['sac'] if 'sac' in p_o else p_o['actor_critic']:,}); SheepRL {p_s['total']:,} (world model {p_s['world_model']:,})."]
     b = load("before_after_64.json")
     if b:
         lines += ["", f"Before/after the hot-path work of issue 8 (64x64x5, same alternating method, "

@@ -357,7 +357,11 @@ def test_imagination_stops_when_every_rollout_has_stopped():
 
 # ----------------------------------------------------------------------------- fixed mode unchanged
 # metrics of the second update of a seeded debug-preset agent (torch.manual_seed(3), one thread),
-# recorded with the code before the adaptive horizon; float.hex for exact comparison
+# recorded with the code before the adaptive horizon (float.hex, so the numbers are exact). CPUs
+# round float32 matmuls and the fused Adam step differently (AMX, AVX-512, AVX2; measured: up to
+# 2e-7 relative on a metric, 2e-10 on the parameter sum), so the check allows 2e-6 and 1e-8. A change
+# of the math moves them further: tau 0.005 -> 0.006 by 2e-5 and 2e-7, horizon 5 -> 4 by 0.8 and
+# 5e-5. Counts stay exact.
 REFERENCE_METRICS = {
     "imagine/cont_mean": "0x1.0ecfaa0000000p-1",
     "imagine/reward_mean": "0x1.409f6e0000000p-13",
@@ -393,7 +397,10 @@ REFERENCE_METRICS = {
 REFERENCE_PARAM_SUM = "0x1.3c7182f9d97e4p+9"
 
 
-def test_fixed_horizon_is_bitwise_the_code_before_the_adaptive_horizon():
+EXACT_METRICS = ("sac/imagined_rows", "sac/masked_starts", "sac/real_rows")
+
+
+def test_fixed_horizon_reproduces_the_code_before_the_adaptive_horizon():
     cfg = dreamer_sac.make_config("dreamer-sac", "debug", ["dreamer_sac.horizon_mode=fixed"], device="cpu")
     torch.manual_seed(3)
     agent = dreamer_sac.build_agent(cfg)
@@ -403,6 +410,13 @@ def test_fixed_horizon_is_bitwise_the_code_before_the_adaptive_horizon():
     replay.add_batch(**{k: v[0].numpy() for k, v in batch.as_dict().items()})
     agent.update(replay)
     metrics = agent.update(replay)
-    assert {k: float(v).hex() for k, v in sorted(metrics.items())} == REFERENCE_METRICS
-    assert float(sum(p.detach().double().sum() for p in agent.parameters())).hex() == REFERENCE_PARAM_SUM
+    assert sorted(metrics) == sorted(REFERENCE_METRICS)
+    for key, hexed in REFERENCE_METRICS.items():
+        expected = float.fromhex(hexed)
+        if key in EXACT_METRICS:
+            assert float(metrics[key]) == expected, key
+        else:
+            assert float(metrics[key]) == pytest.approx(expected, rel=2e-6, abs=1e-12), key
+    param_sum = float(sum(p.detach().double().sum() for p in agent.parameters()))
+    assert param_sum == pytest.approx(float.fromhex(REFERENCE_PARAM_SUM), rel=1e-8)
     assert agent.extra_state() == {} and agent.last_horizon_stats is None

@@ -49,6 +49,11 @@ def test_ordering_is_mean_a_minus_mean_b_with_a_pending_arm_below_plan():
     # lower is better (collisions per km): A's smaller numbers win
     assert claims.ordering([0.5, 0.6], [2.0, 2.5], planned=2, higher_is_better=False)["verdict"] == REPRODUCED
     assert claims.ordering([], [1.0], planned=1)["verdict"] == PENDING
+    # one seed against three: the difference is shown, no interval, and the verdict waits
+    one = claims.ordering([319.2], [297.7, 291.6, 313.4], planned=3, name="A > B")
+    assert one["diff"] == pytest.approx(319.2 - 300.9) and one["low"] is None and one["high"] is None
+    assert one["verdict"] == PENDING
+    assert "difference 18.3 (no interval below 2 seeds an arm)" in claims._part_text(one)
 
 
 def test_claim1_orders_the_four_algorithms_on_the_final_test_return():

@@ -18,6 +18,15 @@ def test_diff_ci_is_mean_b_minus_mean_a_with_arms_resampled_apart():
         stats.diff_ci([], [1.0])
 
 
+def test_mean_difference_is_mean_a_minus_mean_b_and_gives_no_interval_below_two_seeds_an_arm():
+    d = stats.mean_difference([10.0, 10.0], [1.0, 3.0], n=10_000, seed=0)
+    assert d == {"diff": 8.0, "low": 7.0, "high": 9.0}  # the same resamples as diff_ci([1, 3], [10, 10])
+    # one seed in an arm: the difference is shown, the interval (only the other arm's spread) is not
+    assert stats.mean_difference([300.0], [297.7, 291.6, 313.4]) == {"diff": pytest.approx(300.0 - 300.9), "low": None, "high": None}
+    assert stats.mean_difference([], [1.0]) == {"diff": None, "low": None, "high": None}
+    assert stats.mean_difference([2.0], [5.0], min_seeds=1) == {"diff": -3.0, "low": -3.0, "high": -3.0}
+
+
 def test_paired_ci_resamples_units_and_drops_non_finite():
     assert stats.paired_ci([2.0, 2.0, np.nan]) == (2.0, 2.0, 2.0)
     mean, low, high = stats.paired_ci([-1.0, 1.0], n=10_000)

@@ -12,7 +12,7 @@ and the rules of ``results/adaptive_horizon/plan.md``, written before the runs:
 - **Targets:** (1) adaptive15 at least as good as the best fixed arm: the 95% bootstrap interval of
   mean(adaptive15) - mean(best fixed) reaches 0 or above (its upper end >= 0); (2) better than
   fixed15: that interval for fixed15 lies above 0; (3) at most 15% extra time per iteration against
-  fixed H = 5. Intervals: :func:`stats.diff_ci` (seeds resampled within each arm, 10,000 resamples,
+  fixed H = 5. Intervals: :func:`stats.mean_difference` (seeds resampled within each arm, 10,000 resamples,
   seed 0). A target is ``pending`` while an arm has fewer than :data:`PLANNED_SEEDS` seeds.
 
 ``python -m dreamer_sac.experiments.adaptive_summary`` writes the file (``--help``).
@@ -29,7 +29,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 import numpy as np
 
 from dreamer_sac.experiments.report_logs import RunLog, load_run
-from dreamer_sac.experiments.stats import diff_ci
+from dreamer_sac.experiments.stats import mean_difference
 
 COST_ORDER = ("entropy", "kl_head", "disagreement")  # cheapest first (docs/adaptive_horizon.md, cost per iteration)
 ARMS = ("adaptive15", "fixed5", "fixed15")
@@ -93,11 +93,8 @@ def _values(records: Mapping[str, Dict[str, Any]], key: str) -> List[float]:
 
 
 def _difference(a: Sequence[float], b: Sequence[float]) -> Dict[str, Any]:
-    """mean(a) - mean(b) with its 95% interval (None while an arm is empty)."""
-    if not a or not b:
-        return {"diff": None, "low": None, "high": None}
-    diff, low, high = diff_ci(np.asarray(b, np.float64), np.asarray(a, np.float64), n=RESAMPLES, seed=GENERATOR_SEED)
-    return {"diff": diff, "low": low, "high": high}
+    """mean(a) - mean(b) with its 95% interval (None while an arm is empty; no interval below 2 seeds)."""
+    return mean_difference(a, b, n=RESAMPLES, seed=GENERATOR_SEED)
 
 
 def summarize(arms: Mapping[str, Mapping[int, Dict[str, Any]]], signal_results: Sequence[Dict[str, Any]] = (),

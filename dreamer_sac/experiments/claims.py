@@ -4,7 +4,7 @@
 - **Primary number:** a run's final policy's mean return on the ``test`` maps (``eval_test.json``);
   Table 2 reads the final policy on ``long`` (``eval_long.json``).
 - **Ordering "A > B":** the 95% percentile-bootstrap interval of mean(A) - mean(B), seeds resampled
-  within each arm, 10,000 resamples, generator seed 0 (:func:`stats.diff_ci`): **reproduced** if it
+  within each arm, 10,000 resamples, generator seed 0 (:func:`stats.mean_difference`): **reproduced** if it
   lies above 0, **not reproduced** if below 0, **inconclusive** otherwise. An arm with fewer seeds
   than the plan gives it is **pending** (its numbers are shown, the verdict waits).
 - A claim of several orderings is reproduced if all are, not reproduced if any is reversed,
@@ -25,7 +25,7 @@ import numpy as np
 
 from dreamer_sac.experiments import paper_numbers as paper
 from dreamer_sac.experiments.report_logs import Logs, RunLog
-from dreamer_sac.experiments.stats import bootstrap_ci, diff_ci, permutation_p, spearman
+from dreamer_sac.experiments.stats import bootstrap_ci, mean_difference, permutation_p, spearman
 
 CLAIMS_FILE = "claims.json"
 # seeds per arm the plan gives each grid; an arm with fewer is pending
@@ -62,12 +62,12 @@ def ordering(a_values: Sequence[float], b_values: Sequence[float], planned: int,
     better is larger unless ``higher_is_better`` is False (then the interval must lie below 0)."""
     a, b = np.asarray(a_values, np.float64), np.asarray(b_values, np.float64)
     out: Dict[str, Any] = {"name": name, "a": arm_summary(a), "b": arm_summary(b), "higher_is_better": higher_is_better}
-    if a.size == 0 or b.size == 0:
-        return {**out, "diff": None, "low": None, "high": None, "verdict": PENDING}
-    diff, low, high = diff_ci(b, a, n=RESAMPLES, seed=GENERATOR_SEED)  # mean(a) - mean(b)
+    d = mean_difference(a, b, n=RESAMPLES, seed=GENERATOR_SEED)  # no interval while an arm has one seed
+    if d["diff"] is None or min(a.size, b.size) < planned:
+        return {**out, **d, "verdict": PENDING}
+    low, high = (math.nan, math.nan) if d["low"] is None else (d["low"], d["high"])
     verdict = interval_verdict(low, high) if higher_is_better else interval_verdict(-high, -low)
-    verdict = verdict if min(a.size, b.size) >= planned else PENDING
-    return {**out, "diff": diff, "low": low, "high": high, "verdict": verdict}
+    return {**out, **d, "verdict": verdict}
 
 
 def arm_summary(values: np.ndarray) -> Dict[str, Any]:
@@ -266,7 +266,12 @@ def _part_text(part: Dict[str, Any], digits: int = 1) -> str:
     if "rho" in part:
         return f"rho {_n(part['rho'], 2)}, p {_n(part['p'], 3)} over {part['runs']} runs"
     if "a" in part:
-        diff = "" if part["diff"] is None else f"; difference {_n(part['diff'], digits)} [{_n(part['low'], digits)}, {_n(part['high'], digits)}]"
+        if part["diff"] is None:
+            diff = ""
+        elif part["low"] is None:
+            diff = f"; difference {_n(part['diff'], digits)} (no interval below 2 seeds an arm)"
+        else:
+            diff = f"; difference {_n(part['diff'], digits)} [{_n(part['low'], digits)}, {_n(part['high'], digits)}]"
         return f"{_arm_text(part['a'], digits)} vs {_arm_text(part['b'], digits)}{diff}"
     if part.get("mean") is None:
         return "no bias.json with tests"

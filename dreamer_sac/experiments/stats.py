@@ -5,6 +5,7 @@ different seeds brought onto one step grid so they can be averaged point by poin
     grid, ys = common_grid([(steps0, ret0), (steps1, ret1)])      # ys: (seeds, points)
     mean, low, high = bootstrap_ci(ys)                            # one interval per grid point
     diff, low, high = diff_ci(a, b)            # mean(b) - mean(a), seeds resampled within each arm
+    d = mean_difference(a, b)                  # {"diff": mean(a) - mean(b), "low", "high"}; no interval under 2 seeds
     mean, low, high = paired_ci(x - y)         # mean of paired differences, units resampled
     rho = spearman(x, y); p = permutation_p(x, y)                 # rank correlation, its p-value
 """
@@ -142,6 +143,20 @@ def diff_ci(a, b, n: int = 4000, seed: int = 0, confidence: float = 0.95) -> Tup
     alpha = (1.0 - confidence) / 2.0
     low, high = np.quantile(boot, [alpha, 1.0 - alpha])
     return float(b.mean() - a.mean()), float(low), float(high)
+
+
+def mean_difference(a, b, n: int = 10_000, seed: int = 0, min_seeds: int = 2) -> dict:
+    """``mean(a) - mean(b)`` as ``{"diff", "low", "high"}`` with :func:`diff_ci`'s interval (``b``'s
+    seeds resampled first). Everything is None while an arm is empty; the interval is None while an
+    arm has fewer than ``min_seeds`` values, since resampling one seed gives no spread and the
+    interval would then describe only the other arm's seeds."""
+    a, b = np.asarray(a, dtype=np.float64).reshape(-1), np.asarray(b, dtype=np.float64).reshape(-1)
+    if a.size == 0 or b.size == 0:
+        return {"diff": None, "low": None, "high": None}
+    if min(a.size, b.size) < min_seeds:
+        return {"diff": float(a.mean() - b.mean()), "low": None, "high": None}
+    diff, low, high = diff_ci(b, a, n=n, seed=seed)
+    return {"diff": diff, "low": low, "high": high}
 
 
 def paired_ci(differences, n: int = 10_000, seed: int = 0, confidence: float = 0.95) -> Tuple[float, float, float]:

@@ -147,3 +147,16 @@ def test_report_puts_the_claims_first_and_writes_claims_json(tmp_path):
     json.dumps(rep.claim_results)  # JSON-able
     assert Report(logs([run(None, "sac", 0, test=1.0)])).render().count("## The paper's claims") == 0
     assert np.isfinite(rep.claim_results[0]["parts"][2]["a"]["mean"])
+
+
+def test_report_links_the_results_readme_beside_the_claims_only_where_there_is_one(tmp_path):
+    from dreamer_sac.experiments.report import Report
+
+    def rendered():
+        return Report(Logs(tmp_path, [run("compare", "sac", 10, test=1.0)], [], [])).render()
+
+    link = "what we think explains it: [README.md](README.md)."
+    assert link not in rendered()
+    (tmp_path / "README.md").write_text("# Reproduction\n")
+    text = rendered()
+    assert link in text and text.index(link) < text.index("## Runs")

@@ -377,6 +377,9 @@ class Report:
         self.add("## The paper's claims")
         self.add(claims_markdown(self.claim_results))
         self.add(f"Machine-readable: [{CLAIMS_FILE}]({CLAIMS_FILE}).")
+        if (self.root / "README.md").is_file():  # the results' own text: what was observed where a claim fails
+            self.add("What we observed where a claim is not reproduced, and what we think explains it: "
+                     "[README.md](README.md).")
 
     def render(self) -> str:
         self.header()

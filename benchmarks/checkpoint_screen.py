@@ -16,7 +16,7 @@ precision and machine it trained with (``run_info.json``), the training wall min
 and the world-model losses averaged over the log records of the last ``--window`` env steps before
 it (``train/wm/*``: far less noisy than returns). Per arm: means with a 95% percentile bootstrap over
 seeds; per arm after the first: the difference of the means to the first arm with its bootstrap
-interval (seeds resampled per arm; ``screen.diff_ci``). ``--rule ARM`` states the parity rule of
+interval (seeds resampled per arm; ``screen.difference``: none below 2 seeds an arm). ``--rule ARM`` states the parity rule of
 issue 15's screen: no loss beyond seed noise = the interval of ARM − first reaches 0 or above.
 Writes ``OUT.json`` and ``OUT.md``.
 """
@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import screen  # noqa: E402  (diff_ci)
+import screen  # noqa: E402  (difference)
 from learning import _f, _pct as pct  # noqa: E402  (None-safe cell formats)
 from dreamer_sac.experiments.stats import bootstrap_ci  # noqa: E402
 from dreamer_sac.utils.atomic import atomic_write_text  # noqa: E402
@@ -132,13 +132,14 @@ def summarise(arms: Dict[str, List[Path]], step: int, window: int = 1500, rule: 
                 continue
             a = np.asarray([_value(r, k) for r in ref["runs"]], dtype=np.float64)
             b = np.asarray([_value(r, k) for r in arm["runs"]], dtype=np.float64)
-            diffs[k] = list(screen.diff_ci(a, b))
+            d = screen.difference(b, a)  # arm - reference; no interval below 2 seeds an arm
+            diffs[k] = [d["mean"], d["low"], d["high"]]
         out["differences"][name] = diffs
     if rule is not None:
         d = out["differences"][rule]["return_mean"]
         out["rule"] = {"arm": rule, "statement": f"no loss beyond seed noise: the 95% interval of the mean test return, "
                                                  f"{rule} - {ref_name}, reaches 0 or above (upper end >= 0)",
-                       "difference": d, "holds": bool(d[2] >= 0.0)}
+                       "difference": d, "holds": None if d[2] is None else bool(d[2] >= 0.0)}
     return out
 
 
@@ -174,14 +175,14 @@ def markdown(out: dict, title: str, command: str, note: str = "") -> str:
               "| arm | test return | arrivals (pp) | vehicle crashes (pp) | wm total loss | wm image loss | wall min | wm update (s) |",
               "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for name, d in out["differences"].items():
-        g = lambda k, s=1.0, fmt="+.1f": "—" if k not in d else f"{s * d[k][0]:{fmt}} [{s * d[k][1]:{fmt}}, {s * d[k][2]:{fmt}}]"
+        g = lambda k, s=1.0, fmt="+.1f": "—" if k not in d else screen.fmt_difference(*d[k], scale=s, fmt=fmt)
         lines.append(f"| {name} − {out['reference']} | {g('return_mean')} | {g('success_rate', 100, '+.0f')} | "
                      f"{g('end_crash_vehicle', 100, '+.0f')} | {g('wm/total_loss', 1.0, '+.3f')} | "
                      f"{g('wm/image_loss', 1.0, '+.3f')} | {g('wall_minutes')} | {g('wm_update_s', 1.0, '+.3f')} |")
     if "rule" in out:
         r = out["rule"]
-        lines += ["", f"**Rule** ({r['statement']}): {r['difference'][0]:+.1f} [{r['difference'][1]:+.1f}, "
-                      f"{r['difference'][2]:+.1f}] — **{'holds' if r['holds'] else 'fails'}**."]
+        verdict = "undecided (1 seed an arm)" if r["holds"] is None else ("holds" if r["holds"] else "fails")
+        lines += ["", f"**Rule** ({r['statement']}): {screen.fmt_difference(*r['difference'])} — **{verdict}**."]
     if note:
         lines += ["", note]
     return "\n".join(lines) + "\n"

@@ -87,7 +87,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import screen  # noqa: E402  (benchmarks/screen.py: minutes_to, diff_ci, issue_summary, plot)
+import screen  # noqa: E402  (benchmarks/screen.py: minutes_to, difference, issue_summary, plot)
 from dreamer_sac.utils.atomic import atomic_write_json, atomic_write_text, json_safe  # noqa: E402
 from dreamer_sac.utils.rundir import RunDir  # noqa: E402
 
@@ -643,7 +643,7 @@ def means(algos: dict) -> dict:
 
 def differences(algos: dict) -> dict:
     """``"<first> - <other>"``: the difference of the means over the seeds present on both sides,
-    with screen.diff_ci's bootstrap interval (seeds resampled per algorithm)."""
+    with screen.difference's bootstrap interval (seeds resampled per algorithm; none below 2 seeds)."""
     names = list(algos)
     out = {}
     for other in names[1:]:
@@ -655,8 +655,7 @@ def differences(algos: dict) -> dict:
                 continue
             _, b = screen.final_values(ref_seeds, key, common)
             _, a = screen.final_values(other_seeds, key, common)
-            mean, low, high = screen.diff_ci(a, b)
-            d[key] = {"mean": mean, "low": low, "high": high, "n": len(common), "seeds": sorted(common, key=int)}
+            d[key] = {**screen.difference(b, a), "n": len(common), "seeds": sorted(common, key=int)}
         if d:
             out[f"{names[0]} - {other}"] = d
     return out
@@ -769,11 +768,11 @@ def summary_markdown(result: dict) -> str:
                   "|---|---|---:|---:|---:|"]
         for name, d in result["differences"].items():
             r = d["return_mean"]
-            cells = [f"{r['mean']:+.1f} [{r['low']:+.1f}, {r['high']:+.1f}]"]
+            cells = [screen.fmt_difference(r["mean"], r["low"], r["high"])]
             for key in ("success_rate", "route_completion_mean"):
                 x = d.get(key)
                 cells.append("—" if x is None else
-                             f"{100 * x['mean']:+.0f} [{100 * x['low']:+.0f}, {100 * x['high']:+.0f}] pp")
+                             screen.fmt_difference(x["mean"], x["low"], x["high"], 100, "+.0f", " pp"))
             lines.append(f"| {name} | {', '.join(r['seeds'])} | " + " | ".join(cells) + " |")
     lines += ["", "## Every evaluated checkpoint (env steps: test return / success at training wall minutes)", "",
               "| algo | seed | checkpoints | evaluation (wall min, after the training) |", "|---|---:|---|---:|"]

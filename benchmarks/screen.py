@@ -26,7 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from dreamer_sac.experiments.stats import bootstrap_ci, diff_ci  # noqa: E402,F401  (screen.diff_ci: other scripts use it)
+from dreamer_sac.experiments.stats import bootstrap_ci, diff_ci, mean_difference  # noqa: E402,F401  (other scripts use them)
 
 THRESHOLD = 200.0
 KEYS = ("return_mean", "success_rate", "crash_rate", "out_of_road_rate", "route_completion_mean", "avg_speed_kmh")
@@ -103,12 +103,25 @@ def summarise(arms: Dict[str, List[Path]]) -> dict:
     ref = result["arms"][names[0]]
     for other in names[1:]:
         arm = result["arms"][other]
-        diffs = {key: dict(zip(("mean", "low", "high"), diff_ci(final_values(ref["seeds"], key)[1],
-                                                                final_values(arm["seeds"], key)[1])))
+        diffs = {key: difference(final_values(arm["seeds"], key)[1], final_values(ref["seeds"], key)[1])
                  for key in KEYS if key in ref["final_mean"] and key in arm["final_mean"]}
         if diffs:
             result["differences"][f"{other} - {names[0]}"] = diffs
     return result
+
+
+def difference(a, b) -> dict:
+    """``{"mean": mean(a) - mean(b), "low", "high"}``: diff_ci's interval (4,000 resamples, seed 0),
+    None while an arm has fewer than 2 seeds (resampling one seed describes only the other arm)."""
+    d = mean_difference(a, b, n=4000, seed=0)
+    return {"mean": d["diff"], "low": d["low"], "high": d["high"]}
+
+
+def fmt_difference(mean, low, high, scale: float = 1.0, fmt: str = "+.1f", unit: str = "") -> str:
+    """``+12.3 [+1.0, +20.5]`` (times ``scale``), or ``+12.3 (1 seed an arm: no interval)``."""
+    if low is None or high is None:
+        return f"{scale * mean:{fmt}}{unit} (1 seed an arm: no interval)"
+    return f"{scale * mean:{fmt}} [{scale * low:{fmt}}, {scale * high:{fmt}}]{unit}"
 
 
 def issue_summary(result: dict, minutes: float) -> dict:
@@ -157,9 +170,9 @@ def markdown(result: dict, title: str, command: str) -> str:
                   "| comparison | test return | success | crash |", "|---|---:|---:|---:|"]
         for name, d in result["differences"].items():
             r, s, c = d["return_mean"], d["success_rate"], d["crash_rate"]
-            lines.append(f"| {name} | {r['mean']:+.1f} [{r['low']:+.1f}, {r['high']:+.1f}] | "
-                         f"{100 * s['mean']:+.0f} [{100 * s['low']:+.0f}, {100 * s['high']:+.0f}] pp | "
-                         f"{100 * c['mean']:+.0f} [{100 * c['low']:+.0f}, {100 * c['high']:+.0f}] pp |")
+            lines.append(f"| {name} | {fmt_difference(r['mean'], r['low'], r['high'])} | "
+                         f"{fmt_difference(s['mean'], s['low'], s['high'], 100, '+.0f', ' pp')} | "
+                         f"{fmt_difference(c['mean'], c['low'], c['high'], 100, '+.0f', ' pp')} |")
     lines += ["", "## Periodic evaluations (10 test scenarios; the last row of each run is the final 50-scenario one)", "",
               "| arm | seed | " + " | ".join(["step: return / success / crash"]) + " |", "|---|---:|---|"]
     for name, arm in result["arms"].items():

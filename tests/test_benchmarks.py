@@ -322,6 +322,11 @@ def test_checkpoint_screen_compares_arms_at_one_step_with_hand_computed_means_an
     assert lost["rule"]["difference"][2] < 0 and not lost["rule"]["holds"]
     text = cs.markdown(out, "T", "cmd")
     assert "| fp32 | 0 | fp32 | 100.0 ± 1.0 | 20% | 50% |" in text and "— **holds**" in text
+    # one seed in an arm: the difference of the means, no interval, and the rule undecided
+    one = cs.summarise({"fp32": a, "bf16": b[:1]}, step=3000, rule="bf16")
+    assert one["rule"]["difference"] == [pytest.approx(0.0), None, None] and one["rule"]["holds"] is None
+    one_text = cs.markdown(one, "T", "cmd")
+    assert "+0.0 (1 seed an arm: no interval) — **undecided (1 seed an arm)**" in one_text
     with pytest.raises(SystemExit, match="no test evaluation of the checkpoint at env step 4,500"):
         cs.summarise({"fp32": a, "bf16": b}, step=4500)
     with pytest.raises(SystemExit, match="a seed appears twice"):

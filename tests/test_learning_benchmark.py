@@ -537,3 +537,13 @@ def test_a_run_with_model_selection_reports_its_selected_policy(tmp_path):
     entry = learning.collect_run(run)
     assert entry["selected"] and entry["final"]["return_mean"] == 260.0 and entry["final"]["success_rate"] == 0.8
     assert entry["last"]["return_mean"] == 180.0 and entry["minutes_to_200"] == pytest.approx(30.0)
+
+
+def test_difference_over_one_common_seed_has_no_interval():
+    """One seed on both sides: the difference of the two values, and no bootstrap interval."""
+    final = lambda ret: {"final": {"return_mean": ret, "success_rate": 0.5, "route_completion_mean": 0.8}}
+    algos = {"dreamer-sac": {"seeds": {"0": final(280.0), "1": final(205.0)}}, "sac": {"seeds": {"1": final(100.0)}}}
+    d = learning.differences(algos)["dreamer-sac - sac"]["return_mean"]
+    assert d == {"mean": pytest.approx(105.0), "low": None, "high": None, "n": 1, "seeds": ["1"]}
+    text_cell = learning.screen.fmt_difference(d["mean"], d["low"], d["high"])
+    assert text_cell == "+105.0 (1 seed an arm: no interval)"

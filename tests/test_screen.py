@@ -53,3 +53,20 @@ def test_issue_summary_format(tmp_path):
                   "minutes_to_200": pytest.approx(20.0)}  # reached 200 only at the final evaluation (1200 s)
     assert s1["minutes_to_200"] == pytest.approx(10.0)  # 200 at the first periodic evaluation
     assert s2["minutes_to_200"] == pytest.approx(10.0)
+
+
+def test_differences_have_no_interval_while_an_arm_has_one_seed(tmp_path):
+    """Arm minus the first arm: mean(arm) - mean(first) with diff_ci's interval at two seeds an arm;
+    a one-seed arm gives the difference alone (resampling one seed would describe only the other arm)."""
+    first = [fake_run(tmp_path / f"a{s}", s, [(5000, 1200.0, ret, 50)]) for s, ret in ((0, 250.0), (1, 270.0))]
+    two = [fake_run(tmp_path / f"b{s}", s, [(5000, 1200.0, ret, 50)]) for s, ret in ((0, 200.0), (1, 240.0))]
+    one = [fake_run(tmp_path / "c0", 0, [(5000, 1200.0, 300.0, 50)])]
+    result = screen.summarise({"a": first, "b": two, "c": one})
+    d2, d1 = result["differences"]["b - a"]["return_mean"], result["differences"]["c - a"]["return_mean"]
+    assert d2["mean"] == pytest.approx(220.0 - 260.0)
+    mean, low, high = screen.diff_ci([250.0, 270.0], [200.0, 240.0], n=4000, seed=0)
+    assert (d2["low"], d2["high"]) == (low, high) and -70.0 <= low <= -40.0 <= high <= -10.0  # extreme pairs
+    assert d1 == {"mean": pytest.approx(300.0 - 260.0), "low": None, "high": None}
+    text = screen.markdown(result, "T", "cmd")
+    assert "| c - a | +40.0 (1 seed an arm: no interval) | +0 pp (1 seed an arm: no interval) |" in text
+    assert f"| b - a | -40.0 [{low:+.1f}, {high:+.1f}] |" in text

@@ -16,9 +16,9 @@ precision and machine it trained with (``run_info.json``), the training wall min
 and the world-model losses averaged over the log records of the last ``--window`` env steps before
 it (``train/wm/*``: far less noisy than returns). Per arm: means with a 95% percentile bootstrap over
 seeds; per arm after the first: the difference of the means to the first arm with its bootstrap
-interval (seeds resampled per arm; ``screen.difference``: none below 2 seeds an arm). ``--rule ARM`` states the parity rule of
-issue 15's screen: no loss beyond seed noise = the interval of ARM − first reaches 0 or above.
-Writes ``OUT.json`` and ``OUT.md``.
+interval (seeds resampled per arm; ``screen.difference``: none below 2 seeds an arm). ``--rule
+ARM`` states the parity rule of issue 15's screen: no loss beyond seed noise = the interval of ARM
+− first reaches 0 or above (undecided below 2 seeds an arm). Writes ``OUT.json`` and ``OUT.md``.
 """
 
 from __future__ import annotations
